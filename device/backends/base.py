@@ -1,0 +1,68 @@
+"""The hardware seam: one small interface that the simulator and a hardware driver both fill."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+from device.controller import Measurement
+
+
+@dataclass(frozen=True, slots=True)
+class BackendInfo:
+    """What a backend is, for status messages and recordings."""
+
+    kind: str
+    """``sim`` or the name of a hardware driver."""
+    loop_hz: float
+    simulated: bool
+    subject_id: str = ""
+    description: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class GroundTruth:
+    """What only a simulator knows (DESIGN §4): for analysis and tests, never for the controller."""
+
+    terrain: int
+    """Index into :data:`device.sim.gait.TERRAIN_CODES`."""
+    phase_left: float
+    phase_right: float
+    heel_strike_left: bool
+    heel_strike_right: bool
+    human_power_left_w: float
+    human_power_right_w: float
+    metabolic_w: float
+
+
+class Backend(ABC):
+    """Encoders in, torque out, one tick at a time.
+
+    Contract (every implementation, sim or hardware):
+
+    - :meth:`read` returns the latest encoder sample without blocking on anything slower than the
+      hardware bus; a failed read returns ``encoder_ok=False`` rather than raising.
+    - :meth:`write` commands joint torques in N·m (flexion positive). Implementations clamp to
+      their own hardware limits as a last line; the controller's limits come first.
+    - :meth:`close` leaves the actuators at zero torque and is idempotent.
+    """
+
+    @abstractmethod
+    def read(self) -> Measurement:
+        """The latest encoder sample (hip angles, raw velocities, applied torques)."""
+
+    @abstractmethod
+    def write(self, tau_left_nm: float, tau_right_nm: float) -> None:
+        """Command joint torques. The simulator advances one tick here."""
+
+    @abstractmethod
+    def metadata(self) -> BackendInfo:
+        """Static description of this backend."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Zero torque and release the hardware; safe to call twice."""
+
+    def truth(self) -> GroundTruth | None:
+        """Ground truth for the latest tick; ``None`` for real hardware."""
+        return None

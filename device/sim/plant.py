@@ -1,0 +1,322 @@
+"""The human leg + exoskeleton actuator, advanced tick by tick (DESIGN §4).
+
+Per leg, a rigid pendulum about the hip (Winter segment parameters, plus the thigh cuff when worn)
+whose inertia grows in stance (the body rides on the stance leg) and which feels gravity in swing:
+
+    J(σ)·q̈ = τ_h + τ_exo − (1 − σ)·m·g·l_c·sin q + σ·M·g·h·sin(q − q̄)          (σ: foot contact)
+
+The last term is the body vaulting over the stance leg, an inverted pendulum about the middle of
+the hip's excursion q̄: it pulls a flexed stance hip into flexion (early stance: the extensors must
+act, positive work) and an extended one into extension (late stance: the flexors brake, then
+pull off). h = 0.18 m gives the ≈0.5–1 N·m/kg stance hip moments of normal walking.
+
+The human's torque τ_h tracks the intended trajectory q_d (:mod:`device.sim.gait`):
+
+    τ_h = τ_ff − λ·Ê(φ)                       feed-forward: inverse dynamics of q_d, minus the
+                                               exoskeleton torque the person has learned to expect
+        + α·[k_i·e + b_i·ė                     intrinsic muscle impedance (e = q_d − q), no delay
+             + K_r·e(t − d) + B_r·ė(t − d)]    reflexive impedance after the neural delay d
+        + n(t)                                 motor noise (smooth, ~1 % of body weight in N·m)
+
+α = ½ + ½·ā/ā_ref scales the impedance with activation ā, a 0.5 s average of |τ_ff| (short-range
+stiffness and reflex gains grow with background force); ā_ref is level walking's effort. Effortful
+terrain (stair ascent) is therefore stiffer and better damped than stair descent.
+
+Ê(φ) is learned per gait-phase bin with a time constant of a few strides, and λ < 1 (the person
+relies on only part of the help), so the remainder of the exoskeleton torque changes the motion:
+ROM grows with β, and with large β the delayed, filtered positive velocity feedback erodes the
+leg's damping so that noise is amplified — more jerk. Both effects come from the model, not a table.
+
+The actuator (paper §II-D: 32 N·m peak, 1:9 reduction): command saturated at the peak, a
+first-order current-loop lag, Coulomb + viscous friction of motor and gearbox felt at the joint,
+a motor-side encoder (16384 counts/rev → 1/147456 rev at the joint) and velocity from encoder
+differences, as the real device measures it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from device.sim.anthropometry import GRAVITY_M_S2, leg_params
+from device.sim.gait import Intent, IntentGenerator, OUNoise
+from shared.config import MotorConfig, SubjectConfig
+
+F64 = NDArray[np.float64]
+ADAPT_BINS = 50
+STANCE_INERTIA_FRACTION = 0.02
+"""Extra inertia of the stance leg, as a fraction of M·L² (the body it carries)."""
+STANCE_LOAD_LEVER_M = 0.18
+"""Effective lever of the body's weight about the stance hip (inverted-pendulum load)."""
+FRICTION_SMOOTHING_RAD_S = 0.02
+STANDING_CHAIN_STIFFNESS_NM_RAD_KG = 5.0
+STANDING_CHAIN_DAMPING_NMS_RAD_KG = 0.5
+"""Standing with both feet planted, the closed chain through the ground holds the hips."""
+ACTIVATION_REF_NM_PER_KG = 0.13
+"""Mean |feed-forward torque| of level walking: the effort at which impedance is nominal."""
+ACTIVATION_TAU_S = 0.5
+MOTOR_NOISE_FRACTION = 0.012
+"""Standard deviation of the human's torque noise, N·m per kg of body mass."""
+
+
+@dataclass(frozen=True, slots=True)
+class PlantParams:
+    """Everything constant in the plant, derived from the subject and the motor."""
+
+    mass_kg: float
+    inertia: float
+    inertia_stance: float
+    gravity_moment: float
+    k_i: float
+    b_i: float
+    k_r: float
+    b_r: float
+    delay_ticks: int
+    adaptation: float
+    adapt_rate: float
+    noise_nm: float
+    stance_load_nm: float
+    act_ref_nm: float
+    act_gain: float
+    worn: bool
+    peak_nm: float
+    lag_gain: float
+    coulomb_nm: float
+    viscous: float
+    counts_per_rad: float
+
+    @classmethod
+    def build(
+        cls, subject: SubjectConfig, motor: MotorConfig, fs_hz: float, worn: bool
+    ) -> PlantParams:
+        m = subject.mass_kg
+        leg = leg_params(subject.height_m, m, motor.thigh_cuff_mass_kg if worn else 0.0)
+        dt = 1.0 / fs_hz
+        # Adaptation: each bin is visited ~fs·T/ADAPT_BINS ticks per stride (T ≈ 1.15 s).
+        visits = fs_hz * 1.15 / ADAPT_BINS
+        return cls(
+            mass_kg=m,
+            inertia=leg.inertia_kgm2,
+            inertia_stance=STANCE_INERTIA_FRACTION * m * leg.length_m**2,
+            gravity_moment=leg.gravity_moment_nm,
+            k_i=subject.intrinsic_stiffness_nm_per_rad_kg * m,
+            b_i=subject.intrinsic_damping_nms_per_rad_kg * m,
+            k_r=subject.reflex_stiffness_nm_per_rad_kg * m,
+            b_r=subject.reflex_damping_nms_per_rad_kg * m,
+            delay_ticks=max(1, round(subject.neural_delay_s * fs_hz)),
+            adaptation=subject.adaptation,
+            adapt_rate=1.0 / (subject.adaptation_time_strides * visits),
+            noise_nm=MOTOR_NOISE_FRACTION * m,
+            stance_load_nm=m * GRAVITY_M_S2 * STANCE_LOAD_LEVER_M,
+            act_ref_nm=ACTIVATION_REF_NM_PER_KG * m,
+            act_gain=dt / (ACTIVATION_TAU_S + dt),
+            worn=worn,
+            peak_nm=motor.peak_torque_nm,
+            lag_gain=dt / (motor.current_loop_tau_s + dt),
+            coulomb_nm=motor.coulomb_friction_nm if worn else 0.0,
+            viscous=motor.viscous_friction_nms_per_rad if worn else 0.0,
+            counts_per_rad=motor.encoder_counts_per_motor_rev * motor.reduction / (2.0 * math.pi),
+        )
+
+
+# Rows of the per-leg state array.
+Q, DQ, TM, Q_ENC, DQ_ENC, ACT, TAU_H = range(7)
+# Rows of the per-chunk intent array (chunk[row, leg, tick]).
+QD, DQD, FF, GRAV, LOAD, MID, INV_INERTIA, NOISE, BIN, STAND = range(10)
+# Rows of the per-chunk ground-truth log (log[row, leg, tick]).
+LOG_Q, LOG_DQ, LOG_TAU_H, LOG_TM = range(4)
+# Entries of the parameter vector.
+(
+    P_PEAK, P_LAG, P_COUL, P_VISC, P_KI, P_BI, P_KR, P_BR, P_LAM, P_RATE, P_ACT_GAIN,
+    P_ACT_REF, P_CPR, P_DT, P_FRIC_SMOOTH, P_STAND_K, P_STAND_B,
+) = range(17)  # fmt: skip
+
+
+def _identity(fn: Callable[..., Any]) -> Callable[..., Any]:
+    return fn
+
+
+try:  # numba compiles the kernel below when it is installed (ground-station extras)
+    from numba import njit as _njit
+
+    _jit: Callable[[Callable[..., Any]], Callable[..., Any]] = _njit(cache=True, nogil=True)
+    JIT = True
+except ImportError:  # the device's light install: the same kernel, interpreted
+    _jit = _identity
+    JIT = False
+
+
+@_jit
+def _advance(
+    x: F64, adapt: F64, reflex: F64, ch: F64, log: F64, pv: F64, i: int, k: int, u_l: float,
+    u_r: float,
+) -> tuple[float, float, float, float, float, float]:  # fmt: skip
+    """One tick of both legs (module docstring). Written once; compiled by numba if present."""
+    dt = pv[P_DT]
+    lim = pv[P_PEAK]
+    slot = k % reflex.shape[1]
+    for leg in range(2):
+        u = u_l if leg == 0 else u_r
+        q = x[Q, leg]
+        dq = x[DQ, leg]
+        # Ground truth at this tick's time, aligned with the measurement read before it.
+        log[LOG_Q, leg, i] = q
+        log[LOG_DQ, leg, i] = dq
+        # Actuator: saturation, current-loop lag, friction felt at the joint.
+        u = min(max(u, -lim), lim)
+        tm = x[TM, leg] + (u - x[TM, leg]) * pv[P_LAG]
+        tau_exo = tm - pv[P_COUL] * math.tanh(dq / pv[P_FRIC_SMOOTH]) - pv[P_VISC] * dq
+        # Human: learned feed-forward, activation-scaled impedance, delayed reflex, noise.
+        e = ch[QD, leg, i] - q
+        de = ch[DQD, leg, i] - dq
+        delayed = reflex[leg, slot]  # written delay_ticks ticks ago
+        reflex[leg, slot] = pv[P_KR] * e + pv[P_BR] * de
+        b = int(ch[BIN, leg, i])
+        tau_ff = ch[FF, leg, i] - pv[P_LAM] * adapt[leg, b]
+        act = x[ACT, leg] + (abs(tau_ff) - x[ACT, leg]) * pv[P_ACT_GAIN]
+        imp = 0.5 + 0.5 * act / pv[P_ACT_REF]
+        tau_h = tau_ff + imp * (pv[P_KI] * e + pv[P_BI] * de + delayed) + ch[NOISE, leg, i]
+        adapt[leg, b] += pv[P_RATE] * (tau_exo - adapt[leg, b])
+        # Leg dynamics, semi-implicit Euler.
+        mid = ch[MID, leg, i]
+        # Both feet planted (standing): hip rotation must tilt pelvis and trunk, which the closed
+        # chain through the ground resists.
+        stand = ch[STAND, leg, i]
+        tau_chain = -stand * (pv[P_STAND_K] * (q - ch[QD, leg, i]) + pv[P_STAND_B] * dq)
+        ddq = (
+            tau_h
+            + tau_exo
+            + tau_chain
+            - ch[GRAV, leg, i] * math.sin(q)
+            + ch[LOAD, leg, i] * math.sin(q - mid)
+        ) * ch[INV_INERTIA, leg, i]
+        dq += ddq * dt
+        q += dq * dt
+        q_enc = round(q * pv[P_CPR]) / pv[P_CPR]
+        x[DQ_ENC, leg] = (q_enc - x[Q_ENC, leg]) / dt
+        x[Q, leg] = q
+        x[DQ, leg] = dq
+        x[TM, leg] = tm
+        x[Q_ENC, leg] = q_enc
+        x[ACT, leg] = act
+        x[TAU_H, leg] = tau_h
+        log[LOG_TAU_H, leg, i] = tau_h
+        log[LOG_TM, leg, i] = tm
+    return (
+        x[Q_ENC, 0], x[Q_ENC, 1], x[DQ_ENC, 0], x[DQ_ENC, 1], x[TM, 0], x[TM, 1],
+    )  # fmt: skip
+
+
+class Plant:
+    """Both legs and both motors, advanced one tick per :meth:`advance`.
+
+    Intent is pulled from the generator in chunks; everything that depends on intent alone (the
+    inverse-dynamics feed-forward, gravity and load coefficients, inertia) is computed per chunk
+    with numpy, so the per-tick work (:func:`_advance`) is only what depends on the closed loop.
+    """
+
+    def __init__(
+        self,
+        p: PlantParams,
+        intent: IntentGenerator,
+        chunk_ticks: int,
+        seed: int,
+        record: bool = False,
+        jit: bool = True,
+    ) -> None:
+        self.p = p
+        # ``jit=False`` runs the very same kernel interpreted (benchmark baseline, debugging).
+        self._kernel = _advance if jit or not JIT else getattr(_advance, "py_func", _advance)
+        self.dt = intent.dt
+        self._intent = intent
+        self._chunk_ticks = chunk_ticks
+        self._noise = OUNoise(np.random.default_rng(seed), tau_s=0.06, channels=2, rate_hz=50.0)
+        self._x = np.zeros((7, 2))
+        self._x[ACT] = p.act_ref_nm
+        self._adapt = np.zeros((2, ADAPT_BINS))
+        self._reflex = np.zeros((2, p.delay_ticks))
+        self._pv = np.array(
+            [
+                p.peak_nm, p.lag_gain, p.coulomb_nm, p.viscous, p.k_i, p.b_i, p.k_r, p.b_r,
+                p.adaptation, p.adapt_rate, p.act_gain, p.act_ref_nm, p.counts_per_rad, self.dt,
+                FRICTION_SMOOTHING_RAD_S, STANDING_CHAIN_STIFFNESS_NM_RAD_KG * p.mass_kg,
+                STANDING_CHAIN_DAMPING_NMS_RAD_KG * p.mass_kg,
+            ]
+        )  # fmt: skip
+        self.k = 0
+        self._i = 0
+        self.record = record
+        """Keep every tick's ground truth (offline runs); otherwise only the current chunk's."""
+        self.chunks: list[Intent] = []
+        self.logs: list[F64] = []
+        self._refill()
+        # Start on the intended trajectory with the motor at rest.
+        self._x[Q] = self._ch[QD, :, 0]
+        self._x[DQ] = self._ch[DQD, :, 0]
+        c = p.counts_per_rad
+        self._x[Q_ENC] = np.round(self._x[Q] * c) / c
+        x = self._x
+        self.sample = (x[Q_ENC, 0], x[Q_ENC, 1], 0.0, 0.0, 0.0, 0.0)
+        """Encoder angles, encoder velocities and motor torques after the last tick."""
+
+    def _refill(self) -> None:
+        it = self._intent.chunk(self._chunk_ticks)
+        p = self.p
+        n = len(it.t_s)
+        sig = it.stance_weight
+        inertia = p.inertia + sig * p.inertia_stance
+        grav = (1.0 - sig) * p.gravity_moment
+        # The inverted-pendulum load acts while walking; standing upright it vanishes.
+        load = sig * it.walking[:, None] * p.stance_load_nm
+        ch = np.empty((10, 2, n))
+        ch[QD] = it.q.T
+        ch[DQD] = it.dq.T
+        ch[FF] = (inertia * it.ddq + grav * np.sin(it.q) - load * np.sin(it.q - it.q_mid)).T
+        ch[GRAV] = grav.T
+        ch[LOAD] = load.T
+        ch[MID] = it.q_mid.T
+        ch[INV_INERTIA] = (1.0 / inertia).T
+        ch[NOISE] = (self._noise.at(it.t_s) * p.noise_nm).T
+        ch[BIN] = np.clip(np.floor(it.phase * ADAPT_BINS), 0, ADAPT_BINS - 1).T
+        ch[STAND] = 1.0 - it.walking[None, :]
+        self._ch = ch
+        self._log = np.zeros((4, 2, n))
+        self._i = 0
+        self._n = n
+        self.chunk = it
+        if self.record:
+            self.chunks.append(it)
+            self.logs.append(self._log)
+
+    @property
+    def index(self) -> int:
+        """Index within :attr:`chunk` of the next tick to advance."""
+        return self._i
+
+    @property
+    def tau_human(self) -> tuple[float, float]:
+        return float(self._x[TAU_H, 0]), float(self._x[TAU_H, 1])
+
+    @property
+    def velocity(self) -> tuple[float, float]:
+        return float(self._x[DQ, 0]), float(self._x[DQ, 1])
+
+    def advance(self, u_left: float, u_right: float) -> None:
+        """Apply the motor commands (N·m at the joint) for one tick."""
+        if self._i >= self._n:
+            self._refill()
+        self.sample = self._kernel(
+            self._x, self._adapt, self._reflex, self._ch, self._log, self._pv, self._i, self.k,
+            u_left, u_right,
+        )  # fmt: skip
+        self._i += 1
+        self.k += 1
+
+    def truth_columns(self) -> F64:
+        """All recorded (row, leg, tick) ground truth so far (requires ``record``)."""
+        return np.concatenate(self.logs, axis=2)[:, :, : self.k]

@@ -1,0 +1,167 @@
+"""Figures in the layout of the paper's Figs. 3–8, written as PNG (matplotlib, headless)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
+
+from device.sim.gait import TERRAIN_CODES
+from device.sim.runner import RunLog
+from ground_station.offline import CourseResult, SweepResult, TreadmillResult
+from shared.config import TERRAIN_TAGS, Terrain
+
+GAIT = np.linspace(0.0, 100.0, 101)
+TERRAIN_COLORS = {
+    Terrain.STANDING: "#bbbbbb",
+    Terrain.LEVEL: "#4c72b0",
+    Terrain.TURN: "#8172b2",
+    Terrain.STAIR_ASCENT: "#c44e52",
+    Terrain.STAIR_DESCENT: "#55a868",
+}
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def treadmill_figures(res: TreadmillResult, out: Path) -> list[Path]:
+    """Figs. 3–6 of the paper from the simulated treadmill protocol."""
+    out.mkdir(parents=True, exist_ok=True)
+    subs = res.subjects
+    names = [s.subject.subject_id for s in subs]
+    paths = []
+
+    fig, axes = plt.subplots(1, len(subs), figsize=(3.0 * len(subs), 3.0), sharey=True)
+    for ax, s in zip(np.atleast_1d(axes), subs, strict=True):
+        m = np.asarray(s.exo.bout.torque_profile_nm)
+        sd = np.asarray(s.exo.bout.torque_profile_sd_nm)
+        ax.fill_between(GAIT, m - sd, m + sd, alpha=0.25)
+        ax.plot(GAIT, m)
+        ax.axhline(0.0, color="k", lw=0.5)
+        ax.set_title(f"{s.subject.subject_id} ({s.subject.mass_kg:.0f} kg)")
+        ax.set_xlabel("gait cycle (%)")
+    np.atleast_1d(axes)[0].set_ylabel("hip torque (N·m)")
+    fig.suptitle(f"Fig. 3 — exoskeleton hip torque, β = {res.beta}")
+    paths.append(_save(fig, out / "fig3_torque_profiles.png"))
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5), gridspec_kw={"width_ratios": [2, 1]})
+    for s in subs:
+        a1.plot(GAIT, s.exo.bout.power_profile_w_kg or [], label=s.subject.subject_id)
+    a1.axhline(0.0, color="k", lw=0.5)
+    a1.set_xlabel("gait cycle (%)")
+    a1.set_ylabel("power (W/kg)")
+    a1.set_title("(A) P = ω·Γ, per subject")
+    a1.legend(fontsize=8)
+    a2.bar(names, [s.negative_power_pct for s in subs], color="#c44e52")
+    a2.set_ylabel("negative power area (%)")
+    a2.set_title("(B) negative / total power area")
+    fig.suptitle("Fig. 4 — power transmission")
+    paths.append(_save(fig, out / "fig4_power.png"))
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    x = np.arange(len(subs))
+    ax.bar(x - 0.2, [s.noexo.bout.stance_swing_ratio for s in subs], 0.4, label="no exo")
+    ax.bar(x + 0.2, [s.exo.bout.stance_swing_ratio for s in subs], 0.4, label="exo")
+    ax.set_xticks(x, names)
+    ax.set_ylabel("stance / swing time")
+    ax.legend()
+    ax.set_title("Fig. 5 — stance-to-swing ratio")
+    paths.append(_save(fig, out / "fig5_stance_swing.png"))
+
+    fig, axes = plt.subplots(1, len(subs), figsize=(3.0 * len(subs), 3.0), sharey=True)
+    for ax, s in zip(np.atleast_1d(axes), subs, strict=True):
+        ax.plot(GAIT, s.noexo.bout.angle_profile_deg, label="no exo")
+        ax.plot(GAIT, s.exo.bout.angle_profile_deg, label="exo", ls="--")
+        ax.set_title(s.subject.subject_id)
+        ax.set_xlabel("gait cycle (%)")
+    np.atleast_1d(axes)[0].set_ylabel("hip flexion (°)")
+    np.atleast_1d(axes)[0].legend(fontsize=8)
+    fig.suptitle("Fig. 6 — hip flexion/extension, no exo vs exo")
+    paths.append(_save(fig, out / "fig6_hip_angle.png"))
+    return paths
+
+
+def _terrain_spans(log: RunLog) -> list[tuple[float, float, Terrain]]:
+    terr = log.truth.terrain
+    t = log.t_s
+    change = np.flatnonzero(np.diff(terr)) + 1
+    starts = np.concatenate(([0], change))
+    stops = np.concatenate((change, [terr.size]))
+    return [
+        (float(t[a]), float(t[b - 1]), TERRAIN_CODES[int(terr[a])])
+        for a, b in zip(starts, stops, strict=True)
+    ]
+
+
+def course_figures(log: RunLog, res: CourseResult, out: Path) -> list[Path]:
+    """Figs. 7–8: hip angle and torque over the course with terrain tags; negative power %."""
+    out.mkdir(parents=True, exist_ok=True)
+    t = log.t_s
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(12, 7), sharex=True)
+    for a, b, terr in _terrain_spans(log):
+        for ax in (a1, a2, a3):
+            ax.axvspan(a, b, color=TERRAIN_COLORS[terr], alpha=0.12, lw=0)
+        a1.text((a + b) / 2, 1.02, TERRAIN_TAGS[terr], transform=a1.get_xaxis_transform(),
+                ha="center", fontsize=8)  # fmt: skip
+    a1.plot(t, np.degrees(log.q[:, 0]), lw=0.7, label="left")
+    a1.plot(t, np.degrees(log.q[:, 1]), lw=0.7, label="right")
+    a1.set_ylabel("hip angle (°)")
+    a1.legend(loc="upper right", fontsize=8)
+    a2.plot(t, log.tau_applied[:, 0], lw=0.7)
+    a2.plot(t, log.tau_applied[:, 1], lw=0.7)
+    a2.set_ylabel("torque (N·m)")
+    a3.plot(t, log.beta, color="k", lw=1.0)
+    a3.set_ylabel("β (N·m·s/rad)")
+    a3.set_xlabel("time (s)")
+    fig.suptitle(f"Fig. 7 — course {res.course!r}, subject {res.subject.subject_id}")
+    paths = [_save(fig, out / "fig7_course.png")]
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ts = res.terrains
+    ax.bar(
+        [s.tag for s in ts],
+        [s.negative_power_pct for s in ts],
+        color=[TERRAIN_COLORS[Terrain(s.terrain)] for s in ts],
+    )
+    ax.set_ylabel("negative power area (%)")
+    ax.set_title("Fig. 8 — negative power per terrain")
+    paths.append(_save(fig, out / "fig8_negative_power.png"))
+    return paths
+
+
+def sweep_figure(res: SweepResult, out: Path) -> Path:
+    """Objective (mean ± sd over windows and subjects) vs β, per terrain, with ROM and jerk."""
+    out.mkdir(parents=True, exist_ok=True)
+    fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(13, 3.8))
+    for terr in dict.fromkeys(p.terrain for p in res.points):
+        pts = [p for p in res.points if p.terrain == terr]
+        b = np.array([p.beta for p in pts])
+        f = np.array([p.objective_mean for p in pts])
+        sd = np.array([p.objective_sd for p in pts])
+        color = TERRAIN_COLORS[Terrain(terr)]
+        tag = TERRAIN_TAGS[Terrain(terr)]
+        a1.errorbar(b, f - f.mean(), yerr=sd, color=color, capsize=3, label=tag)
+        a1.plot(res.best_beta[terr], (f - f.mean()).max(), "*", color=color, ms=12)
+        a2.plot(b, np.degrees([p.rom_rad_mean for p in pts]) - np.degrees(pts[0].rom_rad_mean),
+                "o-", color=color, label=tag)  # fmt: skip
+        a3.plot(b, [p.jerk_mean - pts[0].jerk_mean for p in pts], "o-", color=color, label=tag)
+    a1.set_xlabel("β (N·m·s/rad)")
+    a1.set_ylabel("objective f − mean (★ best)")
+    a1.legend()
+    a1.set_title(f"f = {res.w_rom_per_rad:g}·ROM − {res.w_jerk_s3_per_rad:g}·jerk")
+    a2.set_xlabel("β")
+    a2.set_ylabel("ΔROM vs β = min (°)")
+    a3.set_xlabel("β")
+    a3.set_ylabel("Δ mean |jerk| (rad/s³)")
+    fig.suptitle("Tuner objective over 2 s windows, fixed β, per terrain (model, not a table)")
+    return _save(fig, out / "sweep_objective.png")

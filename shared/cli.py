@@ -1,0 +1,75 @@
+"""The one console command, ``negdamp``, and its subcommands.
+
+Subcommands live in the package that owns them (device or ground station) and are imported only
+when called, from the explicit table below — so ``negdamp device`` on a board without the
+ground-station extras never imports them, and ``--help`` stays instant.
+
+Each subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from typing import Protocol, cast
+
+from shared.errors import NegdampError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("ground_station.cli_sim", "offline simulation: treadmill protocol, course, β sweep"),
+    "config": ("ground_station.cli_config", "show the default configuration or check a file"),
+    "demo": ("ground_station.cli_demo", "the main job: run the multi-terrain demo"),
+    "bench": ("ground_station.bench", "run the benchmarks and print a table"),
+}
+
+
+class Subcommand(Protocol):
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None: ...
+    def run(self, args: argparse.Namespace) -> int: ...
+
+
+def _usage() -> str:
+    width = max(map(len, COMMANDS))
+    rows = "\n".join(f"  {name:<{width}}  {desc}" for name, (_, desc) in COMMANDS.items())
+    return (
+        "usage: negdamp COMMAND [options]   (negdamp COMMAND --help for its options)\n\n"
+        f"commands:\n{rows}\n"
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in {"-h", "--help"}:
+        print(_usage(), end="")
+        return 0 if args else 2
+    name = args[0]
+    if name not in COMMANDS:
+        print(f"negdamp: unknown command {name!r}\n\n{_usage()}", end="", file=sys.stderr)
+        return 2
+    module_name, desc = COMMANDS[name]
+    try:
+        module = cast(Subcommand, importlib.import_module(module_name))
+    except ModuleNotFoundError as exc:
+        print(
+            f"negdamp {name}: needs {exc.name!r}, which is not installed here "
+            "(install the ground-station extras: pip install 'negdamp[ground]')",
+            file=sys.stderr,
+        )
+        return 2
+    parser = argparse.ArgumentParser(prog=f"negdamp {name}", description=desc)
+    module.add_arguments(parser)
+    ns = parser.parse_args(args[1:])
+    try:
+        return module.run(ns)
+    except NegdampError as exc:
+        print(f"negdamp {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"negdamp {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,236 @@
+"""Frozen, validated configuration for every part of negdamp (DESIGN §8).
+
+Every config is a frozen :class:`msgspec.Struct` loaded from TOML, with units in the field names and
+ranges checked on load: a missing, negative, non-finite or unknown field fails at load naming the
+field. Defaults follow the paper (§II-A, §II-B, §II-D) where it gives a number.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from enum import StrEnum
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import msgspec
+
+from shared.errors import ConfigError
+
+# Float types with physical ranges. NaN fails every comparison and ±inf fails the finite bounds,
+# so these also reject non-finite values from TOML (which allows `nan` and `inf`).
+_BIG = 1e12
+Positive = Annotated[float, msgspec.Meta(gt=0.0, lt=_BIG)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0.0, lt=_BIG)]
+Finite = Annotated[float, msgspec.Meta(gt=-_BIG, lt=_BIG)]
+Fraction = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+
+
+class _Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Base: frozen, keyword-only, unknown fields rejected."""
+
+
+class ControllerConfig(_Config, frozen=True):
+    """The device's control law and its safety limits (paper §II-A, DESIGN §2 and §7)."""
+
+    loop_hz: Annotated[float, msgspec.Meta(ge=50.0, le=5000.0)] = 500.0
+    """Control rate; the paper's BeagleBone Black runs at 500 Hz (§II-D)."""
+    filter_cutoff_hz: Annotated[float, msgspec.Meta(gt=0.1, le=50.0)] = 4.0
+    """Velocity low-pass cutoff; 4 Hz from the paper's power-spectrum analysis (§II-A)."""
+    beta_min: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 1.0
+    beta_max: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 2.5
+    """β bounds in N·m·s/rad while assisting: [1.0, 2.5], tuned experimentally (paper §II-B)."""
+    beta_fixed: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 2.3
+    """Fixed-β mode value: the paper's treadmill protocol uses 2.3 for everyone (§II-C)."""
+    torque_limit_nm: Annotated[float, msgspec.Meta(gt=0.0, le=32.0)] = 20.0
+    """Joint torque saturation; never above the motor's 32 N·m peak (§II-D)."""
+    torque_slew_nm_per_s: Annotated[float, msgspec.Meta(gt=0.0, le=1e5)] = 500.0
+    velocity_deadband_rad_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.05
+    """Inside this band a velocity sign counts as undecided and the stance assignment holds."""
+    angle_min_rad: Annotated[float, msgspec.Meta(ge=-3.2, le=0.0)] = -0.7
+    angle_max_rad: Annotated[float, msgspec.Meta(ge=0.0, le=3.2)] = 2.3
+    velocity_max_rad_s: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 12.0
+    encoder_jump_max_rad: Annotated[float, msgspec.Meta(gt=0.0, le=3.2)] = 0.1
+    """Largest plausible angle change in one tick (0.1 rad at 500 Hz is 50 rad/s)."""
+
+    def __post_init__(self) -> None:
+        if self.beta_min > self.beta_max:
+            raise ValueError(f"beta_min ({self.beta_min}) is above beta_max ({self.beta_max})")
+        if not self.beta_min <= self.beta_fixed <= self.beta_max:
+            raise ValueError(
+                f"beta_fixed ({self.beta_fixed}) is outside [beta_min, beta_max] = "
+                f"[{self.beta_min}, {self.beta_max}]"
+            )
+        if self.filter_cutoff_hz >= self.loop_hz / 2:
+            raise ValueError(
+                f"filter_cutoff_hz ({self.filter_cutoff_hz}) must be below Nyquist "
+                f"({self.loop_hz / 2})"
+            )
+
+
+class Sex(StrEnum):
+    FEMALE = "female"
+    MALE = "male"
+
+
+class SubjectConfig(_Config, frozen=True):
+    """One simulated person. Segment parameters come from height and mass (Winter's tables)."""
+
+    subject_id: Name
+    height_m: Annotated[float, msgspec.Meta(ge=1.2, le=2.2)]
+    mass_kg: Annotated[float, msgspec.Meta(ge=30.0, le=150.0)]
+    neural_delay_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.15)] = 0.04
+    """Delay of the reflexive (feedback) part of the muscle impedance."""
+    reflex_stiffness_nm_per_rad_kg: Annotated[float, msgspec.Meta(ge=0.0, le=20.0)] = 1.5
+    reflex_damping_nms_per_rad_kg: Annotated[float, msgspec.Meta(ge=0.0, le=2.0)] = 0.04
+    intrinsic_stiffness_nm_per_rad_kg: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 1.5
+    intrinsic_damping_nms_per_rad_kg: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.058
+    adaptation: Fraction = 0.75
+    """Fraction of the exoskeleton's average torque the human learns to rely on (feed-forward)."""
+    adaptation_time_strides: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 8.0
+    stride_variability: Annotated[float, msgspec.Meta(ge=0.0, le=0.2)] = 0.02
+    """Coefficient of variation of stride duration and amplitude (stride-to-stride variability)."""
+
+
+class Terrain(StrEnum):
+    STANDING = "standing"
+    LEVEL = "level"
+    TURN = "turn"
+    STAIR_ASCENT = "stair_ascent"
+    STAIR_DESCENT = "stair_descent"
+
+
+TERRAIN_TAGS: dict[Terrain, str] = {
+    Terrain.STANDING: "ST",
+    Terrain.LEVEL: "FW",
+    Terrain.TURN: "TR",
+    Terrain.STAIR_ASCENT: "SA",
+    Terrain.STAIR_DESCENT: "SD",
+}
+"""Short tags as in the paper's Figs. 7–8 (FW flat walking, SA stairs ascending, SD descending)."""
+
+
+class TurnDirection(StrEnum):
+    LEFT = "left"
+    RIGHT = "right"
+
+
+class Segment(_Config, frozen=True):
+    """One bout of a course: a terrain for a duration, at a walking speed."""
+
+    terrain: Terrain
+    duration_s: Annotated[float, msgspec.Meta(gt=0.0, le=86400.0)]
+    speed_m_s: Annotated[float, msgspec.Meta(ge=0.3, le=2.0)] = 1.1
+    """Walking speed on level ground and in turns; stairs set their own pace."""
+    direction: TurnDirection = TurnDirection.LEFT
+    """For turns: the inner leg takes shorter steps."""
+
+
+class CourseConfig(_Config, frozen=True):
+    """A terrain course: segments walked in order, blended over ``transition_s`` at each change."""
+
+    name: Name
+    segments: Annotated[list[Segment], msgspec.Meta(min_length=1, max_length=10000)]
+    transition_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 1.5
+
+    def __post_init__(self) -> None:
+        for i, seg in enumerate(self.segments):
+            if seg.duration_s < self.transition_s:
+                raise ValueError(
+                    f"segments[{i}].duration_s ({seg.duration_s}) is shorter than "
+                    f"transition_s ({self.transition_s})"
+                )
+
+    @property
+    def duration_s(self) -> float:
+        return math.fsum(s.duration_s for s in self.segments)
+
+
+class MotorConfig(_Config, frozen=True):
+    """The exoskeleton's actuator as seen at the joint (paper §II-D: 32 N·m peak, 1:9 reduction)."""
+
+    reduction: Annotated[float, msgspec.Meta(ge=1.0, le=200.0)] = 9.0
+    peak_torque_nm: Annotated[float, msgspec.Meta(gt=0.0, le=200.0)] = 32.0
+    current_loop_tau_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.05)] = 0.0015
+    encoder_counts_per_motor_rev: Annotated[int, msgspec.Meta(ge=16, le=1 << 24)] = 16384
+    coulomb_friction_nm: NonNegative = 0.25
+    viscous_friction_nms_per_rad: NonNegative = 0.04
+    """Friction and viscous loss of motor + gearbox, at the joint (felt by the human when worn)."""
+    exo_mass_kg: Annotated[float, msgspec.Meta(ge=0.0, le=30.0)] = 4.4
+    """Total device mass (eWalk: 4.4 kg, §II-D)."""
+    thigh_cuff_mass_kg: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 0.6
+    """Part of the device mass that moves with each thigh."""
+
+
+class TunerConfig(_Config, frozen=True):
+    """The ground station's β optimizer (paper §II-B)."""
+
+    window_s: Annotated[float, msgspec.Meta(ge=0.5, le=60.0)] = 2.0
+    """Observation window: the paper scores every fixed 2 s window."""
+    w_rom_per_rad: NonNegative = 1.0
+    w_jerk_s3_per_rad: NonNegative = 0.0023
+    """Objective f = w_rom·ROM − w_jerk·mean|q⃛| (paper: f_obj = q_rom − q⃛_mean). The paper gives no
+    scale; the default makes the two terms' spread across β equal in ``negdamp sim sweep``
+    (seed 0, 3 subjects, 3 terrains: balanced w_jerk = 0.00227; see docs/simulator.md)."""
+    jerk_window_s: Annotated[float, msgspec.Meta(ge=0.02, le=1.0)] = 0.15
+    """Savitzky–Golay window for the jerk (third derivative of the hip angle)."""
+    settle_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.5
+    """After β changes, this long is not scored (the ramp and the person's response)."""
+    beta_min: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 1.0
+    beta_max: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 2.5
+    seed: Annotated[int, msgspec.Meta(ge=0, le=2**32 - 1)] = 0
+    n_startup_trials: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 10
+
+
+class SimConfig(_Config, frozen=True):
+    """The offline simulator's run settings."""
+
+    seed: Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)] = 0
+    motor: MotorConfig = msgspec.field(default_factory=MotorConfig)
+    controller: ControllerConfig = msgspec.field(default_factory=ControllerConfig)
+
+
+T = TypeVar("T", bound=msgspec.Struct)
+
+
+def convert(data: Any, kind: type[T], *, source: str) -> T:
+    """Validate already-parsed data as ``kind``; errors name ``source`` and the field path."""
+    try:
+        return msgspec.convert(data, kind, strict=True)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"{source}: invalid {kind.__name__}: {exc}") from None
+
+
+def load_toml(path: str | Path, kind: type[T]) -> T:
+    """Load a TOML file as the config ``kind``; :class:`ConfigError` names the bad field."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return convert(data, kind, source=str(p))
+
+
+def load_packaged(name: str, kind: type[T]) -> T:
+    """Load a TOML shipped in ``shared/data`` (default course, paper cohort)."""
+    text = resources.files("shared").joinpath("data", name).read_text(encoding="utf-8")
+    return convert(tomllib.loads(text), kind, source=f"shared/data/{name}")
+
+
+def default_course() -> CourseConfig:
+    """The 90 s multi-terrain course modelled on the paper's EPFL route (§II-C, Fig. 9)."""
+    return load_packaged("course_default.toml", CourseConfig)
+
+
+def to_toml_dict(cfg: msgspec.Struct) -> dict[str, Any]:
+    """Plain builtins for printing (``negdamp config``) and JSON output."""
+    out: dict[str, Any] = msgspec.to_builtins(cfg)
+    return out
