@@ -197,26 +197,12 @@ _SATURATED = int(Flag.SATURATED)
 _SLEW_LIMITED = int(Flag.SLEW_LIMITED)
 _FAULTED = int(Flag.FAULTED)
 _ASSIST = int(Mode.ASSIST)
+_ENCODER = int(Fault.ENCODER)
+_NONFINITE = int(Fault.NONFINITE)
+_ANGLE_RANGE = int(Fault.ANGLE_RANGE)
+_VELOCITY_RANGE = int(Fault.VELOCITY_RANGE)
+_ENCODER_JUMP = int(Fault.ENCODER_JUMP)
 _isfinite = math.isfinite
-
-
-def check_measurement(p: Params, s: State, m: Measurement) -> int:
-    """Fault bits raised by this sample (0 when it is sane)."""
-    ql, qr, vl, vr = m.q_left, m.q_right, m.dq_left, m.dq_right
-    if not m.encoder_ok:
-        return int(Fault.ENCODER)
-    if not (_isfinite(ql) and _isfinite(qr) and _isfinite(vl) and _isfinite(vr)):
-        return int(Fault.NONFINITE)
-    f = 0
-    if not (p.angle_min_rad <= ql <= p.angle_max_rad and p.angle_min_rad <= qr <= p.angle_max_rad):
-        f |= Fault.ANGLE_RANGE
-    vmax = p.velocity_max_rad_s
-    if not (-vmax <= vl <= vmax and -vmax <= vr <= vmax):
-        f |= Fault.VELOCITY_RANGE
-    # NaN previous angles (first tick) compare False: no jump on the first sample.
-    if abs(ql - s.q_prev_left) > p.jump_max_rad or abs(qr - s.q_prev_right) > p.jump_max_rad:
-        f |= Fault.ENCODER_JUMP
-    return int(f)
 
 
 def step(
@@ -227,20 +213,35 @@ def step(
     ``mode`` is a :class:`Mode`; ``dt`` is the time since the previous tick (slew limit). The filter
     is designed for the nominal rate: a late tick does not redesign it.
     """
-    fault = s.fault | check_measurement(p, s, m)
+    # 1. Sanity of the encoder sample (DESIGN §7); any failure latches a fault.
+    ql, qr, vl, vr = m.q_left, m.q_right, m.dq_left, m.dq_right
+    fault = s.fault
+    if not m.encoder_ok:
+        fault |= _ENCODER
+    elif not (_isfinite(ql) and _isfinite(qr) and _isfinite(vl) and _isfinite(vr)):
+        fault |= _NONFINITE
+    else:
+        lo, hi, vmax = p.angle_min_rad, p.angle_max_rad, p.velocity_max_rad_s
+        if not (lo <= ql <= hi and lo <= qr <= hi):
+            fault |= _ANGLE_RANGE
+        if not (-vmax <= vl <= vmax and -vmax <= vr <= vmax):
+            fault |= _VELOCITY_RANGE
+        # NaN previous angles (first tick) compare False: no jump on the first sample.
+        jump = p.jump_max_rad
+        if abs(ql - s.q_prev_left) > jump or abs(qr - s.q_prev_right) > jump:
+            fault |= _ENCODER_JUMP
     if fault:
         # Fault → zero torque at once, no slew (DESIGN §7). Keep the last sane angles for the jump
         # check and freeze the filters so a NaN never enters their state.
-        keep_l = m.q_left if _isfinite(m.q_left) else s.q_prev_left
-        keep_r = m.q_right if _isfinite(m.q_right) else s.q_prev_right
+        keep_l = ql if _isfinite(ql) else s.q_prev_left
+        keep_r = qr if _isfinite(qr) else s.q_prev_right
         st = s._replace(
             q_prev_left=keep_l, q_prev_right=keep_r, tau_left=0.0, tau_right=0.0, fault=fault
         )
         return st, Output(0.0, 0.0, 0.0, 0.0, s.stance, 0.0, _FAULTED, fault)
 
-    # 4 Hz Butterworth on each velocity (§II-A), direct form II transposed.
+    # 2. 4 Hz Butterworth on each velocity (§II-A), direct form II transposed.
     c = p.filt
-    vl, vr = m.dq_left, m.dq_right
     fl = c.b0 * vl + s.zl1
     zl1 = c.b1 * vl - c.a1 * fl + s.zl2
     zl2 = c.b2 * vl - c.a2 * fl
@@ -248,7 +249,7 @@ def step(
     zr1 = c.b1 * vr - c.a1 * fr + s.zr2
     zr2 = c.b2 * vr - c.a2 * fr
 
-    # Stance (q1) = the leg extending while the other flexes; otherwise hold (§II-A).
+    # 3. Stance (q1) = the leg extending while the other flexes; otherwise hold (§II-A).
     db = p.deadband_rad_s
     stance = s.stance
     if fl < -db and fr > db:
@@ -268,7 +269,7 @@ def step(
     else:
         b = 0.0
 
-    # Γ = β·R·q̇_hip, R = [[1, −1], [0, 1]] (§II-A): Γ1 = β(q̇1 − q̇2), Γ2 = β·q̇2.
+    # 4. Γ = β·R·q̇_hip, R = [[1, −1], [0, 1]] (§II-A): Γ1 = β(q̇1 − q̇2), Γ2 = β·q̇2.
     if stance == LEFT:
         tl = b * (fl - fr)
         tr = b * fr
@@ -276,6 +277,7 @@ def step(
         tr = b * (fr - fl)
         tl = b * fl
 
+    # 5. Saturation, then the slew limit.
     lim = p.torque_limit_nm
     if tl > lim or tl < -lim or tr > lim or tr < -lim:
         tl = min(max(tl, -lim), lim)
@@ -293,7 +295,7 @@ def step(
         tr = s.tau_right + min(max(dr, -dmax), dmax)
         flags |= _SLEW_LIMITED
 
-    st = State(zl1, zl2, zr1, zr2, stance, m.q_left, m.q_right, tl, tr, 0)
+    st = State(zl1, zl2, zr1, zr2, stance, ql, qr, tl, tr, 0)
     return st, Output(tl, tr, fl, fr, stance, b, flags, 0)
 
 

@@ -181,13 +181,14 @@ def bench_treadmill(repeats: int) -> BenchResult:
     """The whole treadmill protocol: 5 subjects × 2 conditions × 5 min (+ 2 min rest each)."""
     subjects = offline.draw_subjects(5, 0)
     par = _median_time(lambda: offline.treadmill(subjects, jobs=2), max(1, repeats // 3))
+    serial = _median_time(lambda: offline.treadmill(subjects, jobs=1), 1)
     return BenchResult(
         name="treadmill protocol 5×2×5 min",
         value=par,
         unit="s",
-        baseline="",
-        baseline_value=None,
-        ratio=None,
+        baseline="same, one process",
+        baseline_value=serial,
+        ratio=serial / par,
         target="≤ 20 s",
         ok=par <= 20.0,
         repeats=max(1, repeats // 3),

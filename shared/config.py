@@ -170,10 +170,10 @@ class TunerConfig(_Config, frozen=True):
     window_s: Annotated[float, msgspec.Meta(ge=0.5, le=60.0)] = 2.0
     """Observation window: the paper scores every fixed 2 s window."""
     w_rom_per_rad: NonNegative = 1.0
-    w_jerk_s3_per_rad: NonNegative = 0.0023
+    w_jerk_s3_per_rad: NonNegative = 0.0024
     """Objective f = w_rom·ROM − w_jerk·mean|q⃛| (paper: f_obj = q_rom − q⃛_mean). The paper gives no
     scale; the default makes the two terms' spread across β equal in ``negdamp sim sweep``
-    (seed 0, 3 subjects, 3 terrains: balanced w_jerk = 0.00227; see docs/simulator.md)."""
+    (seed 0, 3 subjects, 3 terrains: balanced w_jerk = 0.00242; see docs/simulator.md)."""
     jerk_window_s: Annotated[float, msgspec.Meta(ge=0.02, le=1.0)] = 0.15
     """Savitzky–Golay window for the jerk (third derivative of the hip angle)."""
     settle_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.5

@@ -20,6 +20,7 @@ from device.backends.sim import SimBackend
 from device.controller import Flag, Mode
 from device.sim.gait import TERRAIN_CODES
 from device.sim.runner import RunLog, simulate
+from ground_station.offline import draw_subjects
 from shared.config import (
     ControllerConfig,
     CourseConfig,
@@ -36,6 +37,8 @@ SUBJECTS = {
     "small": SubjectConfig(subject_id="small", height_m=1.60, mass_kg=55.0),
     "median": SubjectConfig(subject_id="median", height_m=1.73, mass_kg=66.0),
     "tall": SubjectConfig(subject_id="tall", height_m=1.85, mass_kg=80.0),
+    # The simulated cohort of `negdamp sim treadmill` (paper anthropometrics, seed 0).
+    **{s.subject_id: s for s in draw_subjects(5, 0)},
 }
 MEDIAN = SUBJECTS["median"]
 

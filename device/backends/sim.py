@@ -69,6 +69,7 @@ class SimBackend(Backend):
             loop_hz,
             int(seeds[0].generate_state(1)[0]),
             variability=subject.stride_variability,
+            height_m=subject.height_m,
         )
         self._keep = keep_truth
         self._plant = Plant(

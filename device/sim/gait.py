@@ -51,8 +51,16 @@ class GaitTarget:
     """1 while walking, 0 while standing (blended through transitions)."""
 
 
-def gait_target(seg: Segment) -> GaitTarget:
-    """Normative intent for one course segment (table in the module docstring)."""
+REFERENCE_HEIGHT_M = 1.73
+
+
+def gait_target(seg: Segment, height_m: float = REFERENCE_HEIGHT_M) -> GaitTarget:
+    """Normative intent for one course segment (table in the module docstring).
+
+    On level ground and in turns the person's size matters at a given speed: a shorter person
+    walks at a relatively faster pace, with a higher cadence (∝ (1.73 m / H)^0.4) and a longer
+    stance (the speed used for the stance fraction is scaled by H / 1.73 m), as the paper saw.
+    """
     t = seg.terrain
     if t is Terrain.STAIR_ASCENT:
         return GaitTarget((63.0, 63.0), (2.0, 2.0), 0.66, 88.0, 1.0)
@@ -61,9 +69,10 @@ def gait_target(seg: Segment) -> GaitTarget:
     if t is Terrain.STANDING:
         return GaitTarget((3.0, 3.0), (3.0, 3.0), 0.60, 104.0, 0.0)
     r = seg.speed_m_s / 1.1
+    size = height_m / REFERENCE_HEIGHT_M
     half = 20.0 * r**0.35
-    cadence = 104.0 * r**0.5
-    stance = min(0.68, max(0.56, 0.60 + 0.06 * (1.1 - seg.speed_m_s)))
+    cadence = 104.0 * r**0.5 * size**-0.4
+    stance = min(0.68, max(0.56, 0.60 + 0.06 * (1.1 - seg.speed_m_s * size)))
     if t is Terrain.TURN:
         inner, outer = 0.80, 1.05
         left, right = (inner, outer) if seg.direction is TurnDirection.LEFT else (outer, inner)
@@ -132,7 +141,7 @@ def blend(values: F64, boundaries_s: F64, t: F64, width_s: float) -> F64:
     ``values`` is (segments, D); the result is (len(t), D).
     """
     idx = np.searchsorted(boundaries_s, t, side="right")
-    out = values[idx].copy()
+    out = values[idx]  # fancy indexing already makes a new array
     if width_s <= 0.0:
         return out
     for j, b in enumerate(boundaries_s):
@@ -211,7 +220,12 @@ class IntentGenerator:
     """Width (in cycle fraction) of the smooth edges of the stance indicator."""
 
     def __init__(
-        self, course: CourseConfig, fs_hz: float, seed: int, variability: float = 0.02
+        self,
+        course: CourseConfig,
+        fs_hz: float,
+        seed: int,
+        variability: float = 0.02,
+        height_m: float = REFERENCE_HEIGHT_M,
     ) -> None:
         self.course = course
         self.fs_hz = fs_hz
@@ -221,7 +235,7 @@ class IntentGenerator:
         self._bounds = np.cumsum([s.duration_s for s in segs])[:-1]
         rows = []
         for seg in segs:
-            g = gait_target(seg)
+            g = gait_target(seg, height_m)
             coef = shape_coefficients(g.stance_fraction)
             rows.append(
                 np.concatenate(

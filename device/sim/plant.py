@@ -124,8 +124,11 @@ class PlantParams:
         )
 
 
-# Rows of the per-leg state array.
+# Columns of the per-leg state array st[leg, :]: seven scalars, then the learned expectation of the
+# exoskeleton torque per phase bin, then the reflex delay line.
 Q, DQ, TM, Q_ENC, DQ_ENC, ACT, TAU_H = range(7)
+ADAPT0 = 7
+REFLEX0 = ADAPT0 + ADAPT_BINS
 # Rows of the per-chunk intent array (chunk[row, leg, tick]).
 QD, DQD, FF, GRAV, LOAD, MID, INV_INERTIA, NOISE, BIN, STAND = range(10)
 # Rows of the per-chunk ground-truth log (log[row, leg, tick]).
@@ -153,35 +156,34 @@ except ImportError:  # the device's light install: the same kernel, interpreted
 
 @_jit
 def _advance(
-    x: F64, adapt: F64, reflex: F64, ch: F64, log: F64, pv: F64, i: int, k: int, u_l: float,
-    u_r: float,
-) -> tuple[float, float, float, float, float, float]:  # fmt: skip
+    st: F64, ch: F64, log: F64, pv: F64, i: int, k: int, u_l: float, u_r: float
+) -> tuple[float, float, float, float, float, float]:
     """One tick of both legs (module docstring). Written once; compiled by numba if present."""
     dt = pv[P_DT]
     lim = pv[P_PEAK]
-    slot = k % reflex.shape[1]
+    slot = REFLEX0 + k % (st.shape[1] - REFLEX0)
     for leg in range(2):
         u = u_l if leg == 0 else u_r
-        q = x[Q, leg]
-        dq = x[DQ, leg]
+        q = st[leg, Q]
+        dq = st[leg, DQ]
         # Ground truth at this tick's time, aligned with the measurement read before it.
         log[LOG_Q, leg, i] = q
         log[LOG_DQ, leg, i] = dq
         # Actuator: saturation, current-loop lag, friction felt at the joint.
         u = min(max(u, -lim), lim)
-        tm = x[TM, leg] + (u - x[TM, leg]) * pv[P_LAG]
+        tm = st[leg, TM] + (u - st[leg, TM]) * pv[P_LAG]
         tau_exo = tm - pv[P_COUL] * math.tanh(dq / pv[P_FRIC_SMOOTH]) - pv[P_VISC] * dq
         # Human: learned feed-forward, activation-scaled impedance, delayed reflex, noise.
         e = ch[QD, leg, i] - q
         de = ch[DQD, leg, i] - dq
-        delayed = reflex[leg, slot]  # written delay_ticks ticks ago
-        reflex[leg, slot] = pv[P_KR] * e + pv[P_BR] * de
+        delayed = st[leg, slot]  # written delay_ticks ticks ago
+        st[leg, slot] = pv[P_KR] * e + pv[P_BR] * de
         b = int(ch[BIN, leg, i])
-        tau_ff = ch[FF, leg, i] - pv[P_LAM] * adapt[leg, b]
-        act = x[ACT, leg] + (abs(tau_ff) - x[ACT, leg]) * pv[P_ACT_GAIN]
+        tau_ff = ch[FF, leg, i] - pv[P_LAM] * st[leg, ADAPT0 + b]
+        act = st[leg, ACT] + (abs(tau_ff) - st[leg, ACT]) * pv[P_ACT_GAIN]
         imp = 0.5 + 0.5 * act / pv[P_ACT_REF]
         tau_h = tau_ff + imp * (pv[P_KI] * e + pv[P_BI] * de + delayed) + ch[NOISE, leg, i]
-        adapt[leg, b] += pv[P_RATE] * (tau_exo - adapt[leg, b])
+        st[leg, ADAPT0 + b] += pv[P_RATE] * (tau_exo - st[leg, ADAPT0 + b])
         # Leg dynamics, semi-implicit Euler.
         mid = ch[MID, leg, i]
         # Both feet planted (standing): hip rotation must tilt pelvis and trunk, which the closed
@@ -198,17 +200,17 @@ def _advance(
         dq += ddq * dt
         q += dq * dt
         q_enc = round(q * pv[P_CPR]) / pv[P_CPR]
-        x[DQ_ENC, leg] = (q_enc - x[Q_ENC, leg]) / dt
-        x[Q, leg] = q
-        x[DQ, leg] = dq
-        x[TM, leg] = tm
-        x[Q_ENC, leg] = q_enc
-        x[ACT, leg] = act
-        x[TAU_H, leg] = tau_h
+        st[leg, DQ_ENC] = (q_enc - st[leg, Q_ENC]) / dt
+        st[leg, Q] = q
+        st[leg, DQ] = dq
+        st[leg, TM] = tm
+        st[leg, Q_ENC] = q_enc
+        st[leg, ACT] = act
+        st[leg, TAU_H] = tau_h
         log[LOG_TAU_H, leg, i] = tau_h
         log[LOG_TM, leg, i] = tm
     return (
-        x[Q_ENC, 0], x[Q_ENC, 1], x[DQ_ENC, 0], x[DQ_ENC, 1], x[TM, 0], x[TM, 1],
+        st[0, Q_ENC], st[1, Q_ENC], st[0, DQ_ENC], st[1, DQ_ENC], st[0, TM], st[1, TM],
     )  # fmt: skip
 
 
@@ -236,10 +238,8 @@ class Plant:
         self._intent = intent
         self._chunk_ticks = chunk_ticks
         self._noise = OUNoise(np.random.default_rng(seed), tau_s=0.06, channels=2, rate_hz=50.0)
-        self._x = np.zeros((7, 2))
-        self._x[ACT] = p.act_ref_nm
-        self._adapt = np.zeros((2, ADAPT_BINS))
-        self._reflex = np.zeros((2, p.delay_ticks))
+        self._st = np.zeros((2, REFLEX0 + p.delay_ticks))
+        self._st[:, ACT] = p.act_ref_nm
         self._pv = np.array(
             [
                 p.peak_nm, p.lag_gain, p.coulomb_nm, p.viscous, p.k_i, p.b_i, p.k_r, p.b_r,
@@ -256,12 +256,12 @@ class Plant:
         self.logs: list[F64] = []
         self._refill()
         # Start on the intended trajectory with the motor at rest.
-        self._x[Q] = self._ch[QD, :, 0]
-        self._x[DQ] = self._ch[DQD, :, 0]
+        st = self._st
+        st[:, Q] = self._ch[QD, :, 0]
+        st[:, DQ] = self._ch[DQD, :, 0]
         c = p.counts_per_rad
-        self._x[Q_ENC] = np.round(self._x[Q] * c) / c
-        x = self._x
-        self.sample = (x[Q_ENC, 0], x[Q_ENC, 1], 0.0, 0.0, 0.0, 0.0)
+        st[:, Q_ENC] = np.round(st[:, Q] * c) / c
+        self.sample = (float(st[0, Q_ENC]), float(st[1, Q_ENC]), 0.0, 0.0, 0.0, 0.0)
         """Encoder angles, encoder velocities and motor torques after the last tick."""
 
     def _refill(self) -> None:
@@ -300,20 +300,19 @@ class Plant:
 
     @property
     def tau_human(self) -> tuple[float, float]:
-        return float(self._x[TAU_H, 0]), float(self._x[TAU_H, 1])
+        return float(self._st[0, TAU_H]), float(self._st[1, TAU_H])
 
     @property
     def velocity(self) -> tuple[float, float]:
-        return float(self._x[DQ, 0]), float(self._x[DQ, 1])
+        return float(self._st[0, DQ]), float(self._st[1, DQ])
 
     def advance(self, u_left: float, u_right: float) -> None:
         """Apply the motor commands (N·m at the joint) for one tick."""
         if self._i >= self._n:
             self._refill()
         self.sample = self._kernel(
-            self._x, self._adapt, self._reflex, self._ch, self._log, self._pv, self._i, self.k,
-            u_left, u_right,
-        )  # fmt: skip
+            self._st, self._ch, self._log, self._pv, self._i, self.k, u_left, u_right
+        )
         self._i += 1
         self.k += 1
 
