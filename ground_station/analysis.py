@@ -117,9 +117,9 @@ class Slice:
     stop: int
 
 
-def terrain_bouts(terrain: NDArray[np.int8], fs_hz: float, trim_s: float = 1.5) -> list[
-    tuple[int, Slice]
-]:  # fmt: skip
+def terrain_bouts(
+    terrain: NDArray[np.int8], fs_hz: float, trim_s: float = 1.5
+) -> list[tuple[int, Slice]]:
     """Contiguous runs of one terrain code, trimmed at both ends (transitions are not a terrain)."""
     change = np.flatnonzero(np.diff(terrain)) + 1
     starts = np.concatenate(([0], change))

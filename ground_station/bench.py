@@ -227,11 +227,19 @@ def run(args: argparse.Namespace) -> int:
         table(
             ["benchmark", "median", "unit", "baseline", "baseline", "×", "target", "ok"],
             [
-                [r.name, num(r.value), r.unit, r.baseline or "—", num(r.baseline_value),
-                 num(r.ratio), r.target, {True: "yes", False: "NO", None: "—"}[r.ok]]
+                [
+                    r.name,
+                    num(r.value),
+                    r.unit,
+                    r.baseline or "—",
+                    num(r.baseline_value),
+                    num(r.ratio),
+                    r.target,
+                    {True: "yes", False: "NO", None: "—"}[r.ok],
+                ]
                 for r in results
             ],
         )
-    )  # fmt: skip
+    )
     write_json(args.json, BenchReport(machine=info, results=results))
     return 0

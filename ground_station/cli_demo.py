@@ -1,23 +1,235 @@
-"""``negdamp demo``: the main job. Until the two-process Zenoh demo lands, the offline
-multi-terrain simulation of the default 90 s course."""
+"""``negdamp demo``: the main job — a device and a ground station as two OS processes over real
+Zenoh on loopback, tuning β on the simulated 90 s multi-terrain course.
+
+The demo starts the ground station (listening on an explicit loopback endpoint), waits until it
+accepts connections, starts the device (connecting to it), lets the device run its course, stops
+the station with SIGINT, and reads what both wrote under ``--out``: the device's and station's
+summaries, the station's tuner windows and the telemetry it received. It then prints one summary
+(also ``--json``).
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import datetime as dt
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
 
-from ground_station import cli_sim
+import numpy as np
+
+from ground_station import offline
+from ground_station.output import run_dir, table, write_json
+from shared.config import CourseConfig, SubjectConfig, default_course, load_toml
+from shared.errors import NegdampError
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def wait_listening(host: str, port: int, timeout_s: float, proc: subprocess.Popen[bytes]) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise NegdampError(f"the ground station exited early (code {proc.returncode})")
+        with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
+            return
+        time.sleep(0.05)
+    raise NegdampError(f"the ground station did not listen on {host}:{port} within {timeout_s} s")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--beta", type=float, default=2.3)
+    parser.add_argument("--duration", type=float, help="seconds (default: the whole course)")
+    parser.add_argument("--course", metavar="FILE.toml", help="course (default: the 90 s route)")
+    parser.add_argument("--subject", metavar="FILE.toml", help="simulated subject")
+    parser.add_argument("--endpoint", help="loopback endpoint, default tcp/127.0.0.1:<free port>")
+    parser.add_argument("--out", help="output folder (default runs/demo-<timestamp>)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", help="output folder (default runs/course-<timestamp>)")
     parser.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
 
 
+def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with log.open("wb") as f:
+        return subprocess.Popen(
+            [sys.executable, "-m", "shared.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=env
+        )
+
+
+def _stop(proc: subprocess.Popen[bytes], timeout_s: float) -> int:
+    """SIGINT, then SIGKILL if it does not exit in time (only our own child, by its PID)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
 def run(args: argparse.Namespace) -> int:
-    ns = argparse.Namespace(
-        what="course", beta=args.beta, seed=args.seed, out=args.out, json=args.json,
-        course=None, subject=None,
-    )  # fmt: skip
-    return cli_sim.run(ns)
+    course: CourseConfig = load_toml(args.course, CourseConfig) if args.course else default_course()
+    if args.subject:
+        load_toml(args.subject, SubjectConfig)  # fail now, not in the child
+    duration = args.duration if args.duration is not None else course.duration_s
+    if not 0 < duration <= course.duration_s:
+        raise NegdampError(f"--duration must be in (0, {course.duration_s:g}] s, got {duration}")
+    out = run_dir(args.out, "demo")
+    endpoint = args.endpoint or f"tcp/127.0.0.1:{free_port()}"
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto != "tcp" or host not in {"127.0.0.1", "localhost"} or not port.isdigit():
+        raise NegdampError(f"--endpoint must be tcp/127.0.0.1:PORT (loopback), got {endpoint!r}")
+    print(
+        f"negdamp demo: device ⇄ ground station over Zenoh on {endpoint}; "
+        f"{duration:g} s of course {course.name!r}; output in {out}",
+        flush=True,
+    )
+    (out / "ground").mkdir(exist_ok=True)
+    ground = _spawn(
+        [
+            "ground",
+            "--listen",
+            endpoint,
+            "--out",
+            str(out / "ground"),
+            "--study-dir",
+            str(out / "studies"),
+            "--summary",
+            str(out / "ground" / "summary.json"),
+        ],
+        out / "ground.log",
+    )
+    device: subprocess.Popen[bytes] | None = None
+    try:
+        wait_listening(host, int(port), 20.0, ground)
+        dev_args = [
+            "device",
+            "--connect",
+            endpoint,
+            "--duration",
+            str(duration),
+            "--seed",
+            str(args.seed),
+            "--summary",
+            str(out / "device_summary.json"),
+        ]
+        if args.course:
+            dev_args += ["--course", args.course]
+        if args.subject:
+            dev_args += ["--subject", args.subject]
+        t0 = time.monotonic()
+        device = _spawn(dev_args, out / "device.log")
+        device.wait(duration + 60.0)
+        wall = time.monotonic() - t0
+    finally:
+        if device is not None:
+            _stop(device, 10.0)
+        _stop(ground, 20.0)
+    if device.returncode != 0:
+        raise NegdampError(f"the device exited with code {device.returncode}: see {out}/device.log")
+    summary = build_summary(out, endpoint, wall)
+    print_summary(summary)
+    write_json(out / "summary.json", summary)
+    write_json(args.json, summary)
+    return 0
+
+
+def build_summary(out: Path, endpoint: str, wall_s: float) -> dict[str, Any]:
+    dev = json.loads((out / "device_summary.json").read_text())
+    gs = json.loads((out / "ground" / "summary.json").read_text())
+    device_id = dev["device_id"]
+    g = gs["devices"].get(device_id, {})
+    timing = dev["timing"]
+    summary: dict[str, Any] = {
+        "endpoint": endpoint,
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "device_id": device_id,
+        "wall_s": wall_s,
+        "ticks": dev["ticks"],
+        "late_ticks": timing["late_ticks"],
+        "late_fraction": timing["late_ticks"] / max(1, timing["ticks"]),
+        "mean_rate_hz": timing["mean_rate_hz"],
+        "max_lateness_ms": timing["max_lateness_s"] * 1e3,
+        "work_us_p50": dev["work_us_p50"],
+        "work_us_p99": dev["work_us_p99"],
+        "samples_sent": dev["telemetry_samples"],
+        "samples_received": g.get("samples_received", 0),
+        "telemetry_dropped_batches": dev["telemetry_dropped"],
+        "telemetry_gaps": g.get("gaps", 0),
+        "windows_scored": g.get("windows_scored", 0),
+        "windows_failed": g.get("windows_failed", 0),
+        "failed_reasons": g.get("failed_reasons", {}),
+        "commands_accepted": dev["commands_accepted"],
+        "commands_rejected": dev["commands_rejected"],
+        "latency_ms_p50": g.get("latency_ms_p50"),
+        "latency_ms_p99": g.get("latency_ms_p99"),
+        "round_trip_ms_p50": g.get("round_trip_ms_p50"),
+        "round_trip_ms_p99": g.get("round_trip_ms_p99"),
+        "best_beta": (g.get("best") or {}).get("beta"),
+        "terrains": [],
+    }
+    npz = out / "ground" / f"telemetry_{device_id}.npz"
+    if npz.exists():
+        d = np.load(npz)
+        if "terrain" in d and d["t_s"].size > 1000:
+            q = np.column_stack([d["q_left"], d["q_right"]])
+            tau = np.column_stack([d["tau_applied_left"], d["tau_applied_right"]])
+            _, terrains = offline.terrain_figures(d["t_s"], q, tau, d["beta"], d["terrain"], 500.0)
+            summary["terrains"] = [
+                {
+                    "terrain": t.terrain,
+                    "tag": t.tag,
+                    "seconds": t.seconds,
+                    "beta_mean": t.beta_mean,
+                    "negative_power_pct": t.negative_power_pct,
+                }
+                for t in terrains
+            ]
+    return summary
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    def f(v: Any, spec: str = ".2f") -> str:
+        return "—" if v is None else format(v, spec)
+
+    rej = ", ".join(f"{k} {v}" for k, v in s["commands_rejected"].items()) or "none"
+    print(f"""
+ticks {s["ticks"]}   mean rate {s["mean_rate_hz"]:.2f} Hz   late (> 1 ms) {s["late_ticks"]} \
+({100 * s["late_fraction"]:.2f} %)   max lateness {s["max_lateness_ms"]:.1f} ms
+per-tick work p50 {s["work_us_p50"]:.1f} µs, p99 {s["work_us_p99"]:.1f} µs
+samples sent {s["samples_sent"]}   received {s["samples_received"]}   gaps \
+{s["telemetry_gaps"]}   dropped batches {s["telemetry_dropped_batches"]}
+telemetry latency p50 {f(s["latency_ms_p50"])} ms, p99 {f(s["latency_ms_p99"])} ms
+windows scored {s["windows_scored"]}   failed {s["windows_failed"]} {s["failed_reasons"] or ""}
+β commands accepted {s["commands_accepted"]}   rejected: {rej}
+β round trip (publish → applied, seen in telemetry) p50 {f(s["round_trip_ms_p50"])} ms, \
+p99 {f(s["round_trip_ms_p99"])} ms   best β so far {f(s["best_beta"])}""")
+    if s["terrains"]:
+        print()
+        print(
+            table(
+                ["terrain", "time (s)", "mean β", "negative power (%)"],
+                [
+                    [
+                        f"{t['tag']} {t['terrain']}",
+                        t["seconds"],
+                        t["beta_mean"],
+                        t["negative_power_pct"],
+                    ]
+                    for t in s["terrains"]
+                ],
+            )
+        )

@@ -239,40 +239,48 @@ class CourseResult(msgspec.Struct, frozen=True, kw_only=True):
     terrains: list[TerrainSummary]
 
 
-def course_metrics(log: RunLog, course_name: str, beta: float | None) -> CourseResult:
-    """Per-terrain figures of a course run (paper Figs. 7–8): negative power % of P = ω·Γ."""
-    fs = log.fs_hz
-    t = log.t_s
-    dq = analysis.velocity(t, log.q)
-    power = dq * log.tau_applied
+def terrain_figures(
+    t: np.ndarray,
+    q: np.ndarray,
+    tau_applied: np.ndarray,
+    beta: np.ndarray,
+    terrain: np.ndarray,
+    fs: float,
+) -> tuple[list[TerrainBout], list[TerrainSummary]]:
+    """Per-bout and per-terrain figures (paper Figs. 7–8) from plain arrays, so that a simulated
+    run and telemetry received over the link are analysed by the same code. Negative power is the
+    negative area of P = ω·Γ over its total area, ω from the angle (zero-phase)."""
+    dq = analysis.velocity(t, q)
+    power = dq * tau_applied
     bouts = []
-    for code, sl in analysis.terrain_bouts(log.truth.terrain, fs):
+    masks: dict[Terrain, np.ndarray] = {}
+    for code, sl in analysis.terrain_bouts(terrain, fs):
         terr = TERRAIN_CODES[code]
         seg = slice(sl.start, sl.stop)
+        masks.setdefault(terr, np.zeros(t.size, dtype=bool))[seg] = True
         p = power[seg].ravel()
-        q_deg = np.degrees(log.q[seg])
+        q_deg = np.degrees(q[seg])
         bouts.append(
             TerrainBout(
                 terrain=terr.value,
                 tag=TERRAIN_TAGS[terr],
                 start_s=float(t[sl.start]),
                 duration_s=(sl.stop - sl.start) / fs,
-                beta_mean=float(np.mean(log.beta[seg])),
+                beta_mean=float(np.mean(beta[seg])),
                 negative_power_pct=(
                     metrics.negative_power_percent(p) if np.any(p != 0.0) else None
                 ),
-                peak_torque_nm=float(np.abs(log.tau_applied[seg]).max()),
+                peak_torque_nm=float(np.abs(tau_applied[seg]).max()),
                 rom_deg=float(np.mean(q_deg.max(axis=0) - q_deg.min(axis=0))),
             )
         )
     summaries = []
     for terr in Terrain:
-        mask = np.zeros(log.n, dtype=bool)
-        for code, sl in analysis.terrain_bouts(log.truth.terrain, fs):
-            if TERRAIN_CODES[code] is terr:
-                mask[sl.start : sl.stop] = True
+        mask = masks.get(terr)
+        if mask is None or terr is Terrain.STANDING:
+            continue
         p = power[mask].ravel()
-        if terr is Terrain.STANDING or not np.any(p != 0.0):
+        if not np.any(p != 0.0):
             continue
         summaries.append(
             TerrainSummary(
@@ -280,14 +288,22 @@ def course_metrics(log: RunLog, course_name: str, beta: float | None) -> CourseR
                 tag=TERRAIN_TAGS[terr],
                 seconds=float(mask.sum() / fs),
                 negative_power_pct=metrics.negative_power_percent(p),
-                peak_torque_nm=float(np.abs(log.tau_applied[mask]).max()),
-                beta_mean=float(np.mean(log.beta[mask])),
+                peak_torque_nm=float(np.abs(tau_applied[mask]).max()),
+                beta_mean=float(np.mean(beta[mask])),
             )
         )
+    return bouts, summaries
+
+
+def course_metrics(log: RunLog, course_name: str, beta: float | None) -> CourseResult:
+    """Per-terrain figures of a course run (paper Figs. 7–8)."""
+    bouts, summaries = terrain_figures(
+        log.t_s, log.q, log.tau_applied, log.beta, log.truth.terrain, log.fs_hz
+    )
     return CourseResult(
         course=course_name,
         subject=log.subject,
-        duration_s=log.n / fs,
+        duration_s=log.n / log.fs_hz,
         beta=beta,
         bouts=bouts,
         terrains=summaries,

@@ -111,8 +111,14 @@ def course_figures(log: RunLog, res: CourseResult, out: Path) -> list[Path]:
     for a, b, terr in _terrain_spans(log):
         for ax in (a1, a2, a3):
             ax.axvspan(a, b, color=TERRAIN_COLORS[terr], alpha=0.12, lw=0)
-        a1.text((a + b) / 2, 1.02, TERRAIN_TAGS[terr], transform=a1.get_xaxis_transform(),
-                ha="center", fontsize=8)  # fmt: skip
+        a1.text(
+            (a + b) / 2,
+            1.02,
+            TERRAIN_TAGS[terr],
+            transform=a1.get_xaxis_transform(),
+            ha="center",
+            fontsize=8,
+        )
     a1.plot(t, np.degrees(log.q[:, 0]), lw=0.7, label="left")
     a1.plot(t, np.degrees(log.q[:, 1]), lw=0.7, label="right")
     a1.set_ylabel("hip angle (°)")
@@ -152,8 +158,13 @@ def sweep_figure(res: SweepResult, out: Path) -> Path:
         tag = TERRAIN_TAGS[Terrain(terr)]
         a1.errorbar(b, f - f.mean(), yerr=sd, color=color, capsize=3, label=tag)
         a1.plot(res.best_beta[terr], (f - f.mean()).max(), "*", color=color, ms=12)
-        a2.plot(b, np.degrees([p.rom_rad_mean for p in pts]) - np.degrees(pts[0].rom_rad_mean),
-                "o-", color=color, label=tag)  # fmt: skip
+        a2.plot(
+            b,
+            np.degrees([p.rom_rad_mean for p in pts]) - np.degrees(pts[0].rom_rad_mean),
+            "o-",
+            color=color,
+            label=tag,
+        )
         a3.plot(b, [p.jerk_mean - pts[0].jerk_mean for p in pts], "o-", color=color, label=tag)
     a1.set_xlabel("β (N·m·s/rad)")
     a1.set_ylabel("objective f − mean (★ best)")

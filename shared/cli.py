@@ -18,6 +18,9 @@ from typing import Protocol, cast
 from shared.errors import NegdampError
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "device": ("device.cli", "the device: 500 Hz loop, simulated or hardware backend, over Zenoh"),
+    "ground": ("ground_station.cli_ground", "the ground station: windows, tuner, β commands"),
+    "router": ("shared.router", "a Zenoh router for multi-host setups"),
     "sim": ("ground_station.cli_sim", "offline simulation: treadmill protocol, course, β sweep"),
     "config": ("ground_station.cli_config", "show the default configuration or check a file"),
     "demo": ("ground_station.cli_demo", "the main job: run the multi-terrain demo"),

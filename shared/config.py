@@ -184,6 +184,73 @@ class TunerConfig(_Config, frozen=True):
     n_startup_trials: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 10
 
 
+Endpoint = Annotated[str, msgspec.Meta(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
+
+
+class ZenohMode(StrEnum):
+    PEER = "peer"
+    CLIENT = "client"
+    ROUTER = "router"
+
+
+class ZenohConfig(_Config, frozen=True):
+    """How a process joins the Zenoh network (explicit endpoints; multicast scouting off)."""
+
+    mode: ZenohMode = ZenohMode.PEER
+    listen: list[Endpoint] = msgspec.field(default_factory=list)
+    connect: list[Endpoint] = msgspec.field(default_factory=list)
+    multicast_scouting: bool = False
+    """Off by default: explicit endpoints open in ~1 ms instead of ~0.5 s, and nothing else on
+    the network is discovered by accident."""
+    config_file: str | None = None
+    """A full Zenoh JSON5 configuration (TLS, authentication, ACL), applied first."""
+
+
+class Fallback(StrEnum):
+    HOLD_THEN_MIN = "hold_then_min"
+    """Keep the last β for ``fallback_hold_s``, then ramp to β_min (gentlest assistance)."""
+    TRANSPARENT = "transparent"
+    """Ramp β to zero: no assistance while the link is down."""
+    HOLD = "hold"
+    """Keep the last β for as long as the link is down."""
+
+
+class DeviceConfig(_Config, frozen=True):
+    """The device process (DESIGN §7): identity, loop, β intake, link watchdog."""
+
+    device_id: Name = "exo1"
+    start_mode: Annotated[str, msgspec.Meta(pattern=r"^(adaptive|fixed|transparent)$")] = "adaptive"
+    beta_initial: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 1.75
+    """β applied in adaptive mode until the first command arrives (middle of [1.0, 2.5])."""
+    beta_slew_per_s: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 100.0
+    """How fast the applied β follows a new target (a 1.0 → 2.5 change takes 15 ms); the torque
+    slew limit still bounds how fast the torque itself may change."""
+    telemetry_batch: Annotated[int, msgspec.Meta(ge=1, le=500)] = 10
+    status_hz: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 5.0
+    queue_batches: Annotated[int, msgspec.Meta(ge=1, le=100000)] = 1000
+    """Telemetry batches the publisher may lag behind before the loop drops (and counts) them."""
+    fallback: Fallback = Fallback.HOLD_THEN_MIN
+    fallback_hold_s: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 0.5
+    command_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 10.0
+    """In adaptive mode, no β command for this long counts as a lost link."""
+    stop_ramp_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5
+    controller: ControllerConfig = msgspec.field(default_factory=ControllerConfig)
+    zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
+
+
+class StationConfig(_Config, frozen=True):
+    """The ground station process."""
+
+    station_id: Name = "ground"
+    user_id: Name = "default"
+    devices: Annotated[str, msgspec.Meta(pattern=r"^(\*|[A-Za-z0-9][A-Za-z0-9_.\-]{0,63})$")] = "*"
+    """Which devices to tune: ``*`` for every device seen, or one device id."""
+    tuner: TunerConfig = msgspec.field(default_factory=TunerConfig)
+    min_rom_rad: Annotated[float, msgspec.Meta(ge=0.0, le=2.0)] = 0.09
+    """A window with less hip motion than this (≈5°) is standing still: failed, not scored."""
+    zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
+
+
 class SimConfig(_Config, frozen=True):
     """The offline simulator's run settings."""
 

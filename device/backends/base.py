@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from device.controller import Measurement
 
@@ -20,8 +21,7 @@ class BackendInfo:
     description: str = ""
 
 
-@dataclass(frozen=True, slots=True)
-class GroundTruth:
+class GroundTruth(NamedTuple):
     """What only a simulator knows (DESIGN §4): for analysis and tests, never for the controller."""
 
     terrain: int

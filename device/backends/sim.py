@@ -14,7 +14,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from device.backends.base import Backend, BackendInfo, GroundTruth
 from device.controller import Measurement
-from device.sim.energetics import REST_W_PER_KG, gait_cost_w, hip_muscle_cost_w
+from device.sim.energetics import (
+    REST_W_PER_KG,
+    gait_cost_w,
+    hip_muscle_cost_w,
+    metabolic_rate_w,
+)
 from device.sim.gait import IntentGenerator
 from device.sim.plant import LOG_DQ, LOG_Q, LOG_TAU_H, LOG_TM, Plant, PlantParams
 from shared.config import CourseConfig, MotorConfig, SubjectConfig
@@ -56,6 +61,7 @@ class SimBackend(Backend):
         chunk_s: float = 0.2,
         keep_truth: bool = False,
         jit: bool = True,
+        prefetch: bool = False,
     ) -> None:
         self.subject = subject
         self.course = course
@@ -79,14 +85,15 @@ class SimBackend(Backend):
             int(seeds[1].generate_state(1)[0]),
             record=keep_truth,
             jit=jit,
+            prefetch=prefetch,
         )
         self._carried_kg = (
             self.motor.exo_mass_kg - 2.0 * self.motor.thigh_cuff_mass_kg if worn else 0.0
         )
 
     def read(self) -> Measurement:
-        ql, qr, vl, vr, tl, tr = self._plant.sample
-        return Measurement(ql, qr, vl, vr, True, tl, tr)
+        sample = self._plant.sample
+        return Measurement(sample[0], sample[1], sample[2], sample[3], True, sample[4], sample[5])
 
     def write(self, tau_left_nm: float, tau_right_nm: float) -> None:
         if self.worn:
@@ -107,7 +114,8 @@ class SimBackend(Backend):
         )
 
     def close(self) -> None:
-        """Nothing to release in simulation; the motors simply stop being advanced."""
+        """Stop the intent prefetch thread; the simulated motors simply stop being advanced."""
+        self._plant.close()
 
     @property
     def duration_ticks(self) -> int:
@@ -126,20 +134,19 @@ class SimBackend(Backend):
         pl = self._plant
         if pl.k == 0:
             return None
-        it, i = pl.chunk, pl.index - 1
-        th_l, th_r = pl.tau_human
-        dq_l, dq_r = pl.velocity
-        tau_h = np.array([th_l, th_r])
-        dq = np.array([dq_l, dq_r])
+        i = pl.index - 1
+        terrain, ph_l, ph_r, hs_l, hs_r, speed = pl.truth_lists
+        _, _, _, _, _, _, th_l, th_r, dq_l, dq_r, hip = pl.sample
+        code = terrain[i]
         return GroundTruth(
-            terrain=int(it.terrain[i]),
-            phase_left=float(it.phase[i, 0]),
-            phase_right=float(it.phase[i, 1]),
-            heel_strike_left=bool(it.heel_strike[i, 0]),
-            heel_strike_right=bool(it.heel_strike[i, 1]),
-            human_power_left_w=th_l * dq_l,
-            human_power_right_w=th_r * dq_r,
-            metabolic_w=float(self._metabolic(it.terrain[i], it.speed_m_s[i], tau_h, dq)),
+            code,
+            ph_l[i],
+            ph_r[i],
+            hs_l[i],
+            hs_r[i],
+            th_l * dq_l,
+            th_r * dq_r,
+            metabolic_rate_w(code, speed[i], self.subject.mass_kg, self._carried_kg, hip),
         )
 
     def truth_log(self) -> TruthLog:

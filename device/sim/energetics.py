@@ -25,6 +25,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from device.sim.jit import jit
 from shared.config import Terrain
 
 REST_W_PER_KG = 1.2
@@ -47,6 +48,15 @@ def net_cost_w_per_kg(terrain: Terrain, speed_m_s: float) -> float:
         return _NET_W_PER_KG[terrain]
     level = 2.0 * speed_m_s
     return 1.1 * level if terrain is Terrain.TURN else level
+
+
+@jit
+def hip_cost_w(tau_h: float, dq: float) -> float:
+    """Metabolic rate of one hip's muscles for one sample (W): :func:`hip_muscle_cost_w`'s
+    formula in scalars, for the per-tick kernel."""
+    p = tau_h * dq
+    work = p / ETA_POSITIVE if p > 0.0 else -p / ETA_NEGATIVE
+    return work + TORQUE_COST_W_PER_NM * abs(tau_h)
 
 
 def hip_muscle_cost_w(tau_h: ArrayLike, dq: ArrayLike) -> NDArray[np.float64]:
@@ -108,3 +118,14 @@ def calorimetry(
     vo2 = kin * 60.0 / 4186.8 / (3.941 + 1.106 * rer)
     vo2 = vo2 * (1.0 + noise * rng.standard_normal(vo2.size))
     return edges[1:], vo2, rer * vo2
+
+
+_TERRAINS = tuple(Terrain)
+
+
+def metabolic_rate_w(
+    terrain_code: int, speed_m_s: float, mass_kg: float, carried_kg: float, hip_w: float
+) -> float:
+    """The proxy for one sample in plain floats, given the hips' cost (:func:`hip_cost_w`)."""
+    per_kg = net_cost_w_per_kg(_TERRAINS[terrain_code], speed_m_s)
+    return REST_W_PER_KG * mass_kg + GAIT_SHARE * per_kg * (mass_kg + carried_kg) + hip_w

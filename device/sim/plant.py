@@ -36,7 +36,8 @@ differences, as the real device measures it.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+import queue
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,7 +45,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from device.sim.anthropometry import GRAVITY_M_S2, leg_params
+from device.sim.energetics import hip_cost_w
 from device.sim.gait import Intent, IntentGenerator, OUNoise
+from device.sim.jit import JIT, jit
 from shared.config import MotorConfig, SubjectConfig
 
 F64 = NDArray[np.float64]
@@ -124,10 +127,10 @@ class PlantParams:
         )
 
 
-# Columns of the per-leg state array st[leg, :]: seven scalars, then the learned expectation of the
+# Columns of the per-leg state array st[leg, :]: eight scalars, then the learned expectation of the
 # exoskeleton torque per phase bin, then the reflex delay line.
-Q, DQ, TM, Q_ENC, DQ_ENC, ACT, TAU_H = range(7)
-ADAPT0 = 7
+Q, DQ, TM, Q_ENC, DQ_ENC, ACT, TAU_H, DQ_TICK = range(8)
+ADAPT0 = 8
 REFLEX0 = ADAPT0 + ADAPT_BINS
 # Rows of the per-chunk intent array (chunk[row, leg, tick]).
 QD, DQD, FF, GRAV, LOAD, MID, INV_INERTIA, NOISE, BIN, STAND = range(10)
@@ -135,33 +138,35 @@ QD, DQD, FF, GRAV, LOAD, MID, INV_INERTIA, NOISE, BIN, STAND = range(10)
 LOG_Q, LOG_DQ, LOG_TAU_H, LOG_TM = range(4)
 # Entries of the parameter vector.
 (
-    P_PEAK, P_LAG, P_COUL, P_VISC, P_KI, P_BI, P_KR, P_BR, P_LAM, P_RATE, P_ACT_GAIN,
-    P_ACT_REF, P_CPR, P_DT, P_FRIC_SMOOTH, P_STAND_K, P_STAND_B,
-) = range(17)  # fmt: skip
+    P_PEAK,
+    P_LAG,
+    P_COUL,
+    P_VISC,
+    P_KI,
+    P_BI,
+    P_KR,
+    P_BR,
+    P_LAM,
+    P_RATE,
+    P_ACT_GAIN,
+    P_ACT_REF,
+    P_CPR,
+    P_DT,
+    P_FRIC_SMOOTH,
+    P_STAND_K,
+    P_STAND_B,
+) = range(17)
 
 
-def _identity(fn: Callable[..., Any]) -> Callable[..., Any]:
-    return fn
-
-
-try:  # numba compiles the kernel below when it is installed (ground-station extras)
-    from numba import njit as _njit
-
-    _jit: Callable[[Callable[..., Any]], Callable[..., Any]] = _njit(cache=True, nogil=True)
-    JIT = True
-except ImportError:  # the device's light install: the same kernel, interpreted
-    _jit = _identity
-    JIT = False
-
-
-@_jit
+@jit
 def _advance(
     st: F64, ch: F64, log: F64, pv: F64, i: int, k: int, u_l: float, u_r: float
-) -> tuple[float, float, float, float, float, float]:
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float]:
     """One tick of both legs (module docstring). Written once; compiled by numba if present."""
     dt = pv[P_DT]
     lim = pv[P_PEAK]
     slot = REFLEX0 + k % (st.shape[1] - REFLEX0)
+    hip = 0.0
     for leg in range(2):
         u = u_l if leg == 0 else u_r
         q = st[leg, Q]
@@ -169,6 +174,7 @@ def _advance(
         # Ground truth at this tick's time, aligned with the measurement read before it.
         log[LOG_Q, leg, i] = q
         log[LOG_DQ, leg, i] = dq
+        st[leg, DQ_TICK] = dq
         # Actuator: saturation, current-loop lag, friction felt at the joint.
         u = min(max(u, -lim), lim)
         tm = st[leg, TM] + (u - st[leg, TM]) * pv[P_LAG]
@@ -207,11 +213,23 @@ def _advance(
         st[leg, Q_ENC] = q_enc
         st[leg, ACT] = act
         st[leg, TAU_H] = tau_h
+        hip += hip_cost_w(tau_h, st[leg, DQ_TICK])
         log[LOG_TAU_H, leg, i] = tau_h
         log[LOG_TM, leg, i] = tm
+    # Encoders and motor torques (what a read returns), then ground truth of this tick.
     return (
-        st[0, Q_ENC], st[1, Q_ENC], st[0, DQ_ENC], st[1, DQ_ENC], st[0, TM], st[1, TM],
-    )  # fmt: skip
+        st[0, Q_ENC],
+        st[1, Q_ENC],
+        st[0, DQ_ENC],
+        st[1, DQ_ENC],
+        st[0, TM],
+        st[1, TM],
+        st[0, TAU_H],
+        st[1, TAU_H],
+        st[0, DQ_TICK],
+        st[1, DQ_TICK],
+        hip,
+    )
 
 
 class Plant:
@@ -230,6 +248,7 @@ class Plant:
         seed: int,
         record: bool = False,
         jit: bool = True,
+        prefetch: bool = False,
     ) -> None:
         self.p = p
         # ``jit=False`` runs the very same kernel interpreted (benchmark baseline, debugging).
@@ -242,29 +261,58 @@ class Plant:
         self._st[:, ACT] = p.act_ref_nm
         self._pv = np.array(
             [
-                p.peak_nm, p.lag_gain, p.coulomb_nm, p.viscous, p.k_i, p.b_i, p.k_r, p.b_r,
-                p.adaptation, p.adapt_rate, p.act_gain, p.act_ref_nm, p.counts_per_rad, self.dt,
-                FRICTION_SMOOTHING_RAD_S, STANDING_CHAIN_STIFFNESS_NM_RAD_KG * p.mass_kg,
+                p.peak_nm,
+                p.lag_gain,
+                p.coulomb_nm,
+                p.viscous,
+                p.k_i,
+                p.b_i,
+                p.k_r,
+                p.b_r,
+                p.adaptation,
+                p.adapt_rate,
+                p.act_gain,
+                p.act_ref_nm,
+                p.counts_per_rad,
+                self.dt,
+                FRICTION_SMOOTHING_RAD_S,
+                STANDING_CHAIN_STIFFNESS_NM_RAD_KG * p.mass_kg,
                 STANDING_CHAIN_DAMPING_NMS_RAD_KG * p.mass_kg,
             ]
-        )  # fmt: skip
+        )
         self.k = 0
         self._i = 0
         self.record = record
         """Keep every tick's ground truth (offline runs); otherwise only the current chunk's."""
         self.chunks: list[Intent] = []
         self.logs: list[F64] = []
+        self._closed = False
+        self._ready: queue.Queue[tuple[Intent, F64, tuple[list[Any], ...]]] | None = None
+        self.truth_lists: tuple[list[Any], ...] = ()
+        """This chunk's terrain, phase (L, R), heel strikes (L, R) and speed, as lists."""
         self._refill()
+        if prefetch:
+            # Live runs: the next chunk is prepared in a background thread while this one is
+            # consumed, so no tick pays for generating intent (a few ms of numpy per chunk).
+            self._ready = queue.Queue(maxsize=1)
+            self._thread = threading.Thread(
+                target=self._prefetch_loop, name="negdamp-sim-intent", daemon=True
+            )
+            self._thread.start()
+        self._warm_up()
         # Start on the intended trajectory with the motor at rest.
         st = self._st
         st[:, Q] = self._ch[QD, :, 0]
         st[:, DQ] = self._ch[DQD, :, 0]
         c = p.counts_per_rad
         st[:, Q_ENC] = np.round(st[:, Q] * c) / c
-        self.sample = (float(st[0, Q_ENC]), float(st[1, Q_ENC]), 0.0, 0.0, 0.0, 0.0)
-        """Encoder angles, encoder velocities and motor torques after the last tick."""
+        z = 0.0
+        self.sample = (float(st[0, Q_ENC]), float(st[1, Q_ENC]), z, z, z, z, z, z, z, z, z)
+        """After the last tick: encoder angles, encoder velocities, motor torques (a read), then
+        the human's torques, true velocities and hip muscle cost (ground truth)."""
 
-    def _refill(self) -> None:
+    def _prepare(self) -> tuple[Intent, F64, tuple[list[Any], ...]]:
+        """The next chunk of intent and its per-tick coefficients (pure numpy, no loop state)."""
         it = self._intent.chunk(self._chunk_ticks)
         p = self.p
         n = len(it.t_s)
@@ -284,6 +332,36 @@ class Plant:
         ch[NOISE] = (self._noise.at(it.t_s) * p.noise_nm).T
         ch[BIN] = np.clip(np.floor(it.phase * ADAPT_BINS), 0, ADAPT_BINS - 1).T
         ch[STAND] = 1.0 - it.walking[None, :]
+        # Ground truth as plain lists, so that reading one tick of it costs list lookups only.
+        truth = (
+            it.terrain.tolist(),
+            it.phase[:, 0].tolist(),
+            it.phase[:, 1].tolist(),
+            it.heel_strike[:, 0].tolist(),
+            it.heel_strike[:, 1].tolist(),
+            it.speed_m_s.tolist(),
+        )
+        return it, ch, truth
+
+    def _prefetch_loop(self) -> None:
+        ready = self._ready
+        assert ready is not None
+        while not self._closed:
+            item = self._prepare()
+            while not self._closed:
+                try:
+                    ready.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+
+    def _refill(self) -> None:
+        if self._ready is None:
+            it, ch, truth = self._prepare()
+        else:
+            it, ch, truth = self._ready.get()
+        self.truth_lists = truth
+        n = len(it.t_s)
         self._ch = ch
         self._log = np.zeros((4, 2, n))
         self._i = 0
@@ -293,18 +371,27 @@ class Plant:
             self.chunks.append(it)
             self.logs.append(self._log)
 
+    def _warm_up(self) -> None:
+        """Run the kernel once on scratch copies so compiling/loading it is not the first tick."""
+        self._kernel(
+            self._st.copy(),
+            self._ch[:, :, :1].copy(),
+            np.zeros((4, 2, 1)),
+            self._pv,
+            0,
+            0,
+            0.0,
+            0.0,
+        )
+
+    def close(self) -> None:
+        """Stop the prefetch thread (if any)."""
+        self._closed = True
+
     @property
     def index(self) -> int:
         """Index within :attr:`chunk` of the next tick to advance."""
         return self._i
-
-    @property
-    def tau_human(self) -> tuple[float, float]:
-        return float(self._st[0, TAU_H]), float(self._st[1, TAU_H])
-
-    @property
-    def velocity(self) -> tuple[float, float]:
-        return float(self._st[0, DQ]), float(self._st[1, DQ])
 
     def advance(self, u_left: float, u_right: float) -> None:
         """Apply the motor commands (N·m at the joint) for one tick."""

@@ -1,0 +1,166 @@
+"""The device's Zenoh link (DESIGN §6–7): nothing here ever blocks the control loop.
+
+- Commands arrive in Zenoh callbacks that only append the raw payload to a bounded deque (or count
+  it as too large without copying it); the loop pops and validates a bounded number per tick.
+- Telemetry, status and events go through a bounded queue to a publisher thread that encodes and
+  puts them; when the queue is full the loop drops the message and counts it.
+- Ground-station liveliness is tracked by a callback that adds/removes a key in a set.
+- The device's own liveliness token, and a queryable that answers with its configuration.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import queue
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import msgspec
+import zenoh
+
+from shared import keys, protocol
+
+log = logging.getLogger("negdamp.device.link")
+
+COMMAND_QUEUE = 1024
+"""Raw commands held between ticks; a flood beyond this is dropped and counted (``overflow``)."""
+
+Command = tuple[str, bytes]
+"""(``"beta"`` | ``"mode"``, raw payload)."""
+
+
+class ZenohLink:
+    """Everything the device says and hears over Zenoh."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        device_id: str,
+        *,
+        queue_size: int,
+        config_reply: Callable[[], bytes],
+    ) -> None:
+        self.session = session
+        self.device_id = device_id
+        self._commands: collections.deque[Command] = collections.deque()
+        self.overflow = 0
+        """Commands dropped because the command queue was full."""
+        self.too_large = 0
+        """Commands dropped in the callback because their payload was too large to copy."""
+        self._stations: set[str] = set()
+        self._station_seen = False
+        self._out: queue.Queue[tuple[str, Any] | None] = queue.Queue(maxsize=queue_size)
+        self.sent = {"telemetry": 0, "status": 0, "events": 0}
+        self.dropped = 0
+        self.publish_errors = 0
+        cc = zenoh.CongestionControl.BLOCK
+        self._pubs = {
+            "telemetry": session.declare_publisher(
+                keys.telemetry(device_id), congestion_control=cc
+            ),
+            "status": session.declare_publisher(keys.status(device_id), congestion_control=cc),
+            "events": session.declare_publisher(keys.events(device_id), congestion_control=cc),
+        }
+        self._codecs: dict[str, protocol.Codec[Any]] = {
+            "telemetry": protocol.TELEMETRY,
+            "status": protocol.STATUS,
+            "events": protocol.EVENT,
+        }
+        self._subs = [
+            session.declare_subscriber(keys.cmd_beta(device_id), self._on_beta),
+            session.declare_subscriber(keys.cmd_mode(device_id), self._on_mode),
+        ]
+        self._station_watch = session.liveliness().declare_subscriber(
+            keys.ALL_STATIONS_ALIVE, self._on_station, history=True
+        )
+        self._token = session.liveliness().declare_token(keys.device_alive(device_id))
+        self._config_reply = config_reply
+        self._queryable = session.declare_queryable(keys.config(device_id), self._on_query)
+        self._thread = threading.Thread(target=self._publish_loop, name="negdamp-publisher")
+        self._thread.daemon = True
+        self._thread.start()
+
+    # --- Zenoh callbacks: tiny, never block -----------------------------------------------------
+
+    def _enqueue(self, kind: str, sample: zenoh.Sample) -> None:
+        if len(sample.payload) > protocol.MAX_COMMAND_BYTES:
+            self.too_large += 1
+            return
+        if len(self._commands) >= COMMAND_QUEUE:
+            self.overflow += 1
+            return
+        self._commands.append((kind, sample.payload.to_bytes()))
+
+    def _on_beta(self, sample: zenoh.Sample) -> None:
+        self._enqueue("beta", sample)
+
+    def _on_mode(self, sample: zenoh.Sample) -> None:
+        self._enqueue("mode", sample)
+
+    def _on_station(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._stations.add(key)
+            self._station_seen = True
+        else:
+            self._stations.discard(key)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, self._config_reply())
+
+    # --- what the loop calls -------------------------------------------------------------------
+
+    def poll_commands(self, limit: int) -> list[Command]:
+        """Up to ``limit`` raw commands, oldest first (bounded work per tick)."""
+        out: list[Command] = []
+        pop = self._commands.popleft
+        while self._commands and len(out) < limit:
+            out.append(pop())
+        return out
+
+    @property
+    def station_alive(self) -> bool | None:
+        """True if a ground station's token is alive; None before any was ever seen."""
+        if self._stations:
+            return True
+        return False if self._station_seen else None
+
+    def send(self, kind: str, msg: msgspec.Struct) -> bool:
+        """Hand a message to the publisher thread; False (and counted) if its queue is full."""
+        try:
+            self._out.put_nowait((kind, msg))
+        except queue.Full:
+            self.dropped += 1
+            return False
+        return True
+
+    # --- publisher thread ----------------------------------------------------------------------
+
+    def _publish_loop(self) -> None:
+        while True:
+            item = self._out.get()
+            if item is None:
+                return
+            kind, msg = item
+            try:
+                self._pubs[kind].put(self._codecs[kind].encode(msg))
+                self.sent[kind] += 1
+            except zenoh.ZError as exc:  # a closed or failing session must not kill the thread
+                self.publish_errors += 1
+                log.warning("publish %s failed: %s", kind, exc)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Flush what is queued (bounded by ``timeout_s``), then undeclare everything."""
+        with contextlib.suppress(queue.Full):
+            self._out.put(None, timeout=timeout_s)
+        self._thread.join(timeout_s)
+        for sub in self._subs:
+            sub.undeclare()
+        self._station_watch.undeclare()
+        self._queryable.undeclare()
+        self._token.undeclare()
+        for pub in self._pubs.values():
+            pub.undeclare()

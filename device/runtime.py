@@ -1,0 +1,411 @@
+"""The device process (DESIGN §7): the 500 Hz loop, its state machine, β intake and watchdog.
+
+Per tick, in this order, with bounded work and no waiting on anything but the loop timer:
+
+1. read the backend; 2. take up to ``COMMANDS_PER_TICK`` queued commands and validate them;
+3. run the link watchdog; 4. choose the β target (state, mode, fallback) and slew the applied β
+toward it; 5. the control law (:func:`device.controller.step`); 6. write the torques;
+7. append the sample to the telemetry batch, hand full batches and periodic status to the link.
+
+States: IDLE (transparent), ASSISTING, STOPPING (torque slews to zero, then IDLE), FAULT (zero
+torque until ``clear_fault``). The stop command always works: it is honoured in every state.
+
+Watchdog and fallback (``DeviceConfig.fallback``): the link is lost when no ground station's
+liveliness token is alive (after one was seen), or — in adaptive mode — when no β command has
+arrived for ``command_timeout_s``. Then ``hold_then_min`` keeps the last β for
+``fallback_hold_s`` and ramps to β_min; ``transparent`` drops assistance (torque slews to zero);
+``hold`` keeps the last β. When the link returns, the next accepted command ends the fallback.
+"""
+
+from __future__ import annotations
+
+import math
+import resource
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from device.backends.base import Backend, GroundTruth
+from device.controller import Measurement, Output, Params, State, clear_fault, step
+from device.controller import Mode as LawMode
+from device.timing import Clock, LoopTimer
+from shared import protocol
+from shared.config import DeviceConfig, Fallback
+from shared.protocol import DeviceFlag, DeviceState, Mode, Reason, Rejected
+
+COMMANDS_PER_TICK = 16
+
+
+class Link(Protocol):
+    """What the loop needs from the network (:class:`device.link.ZenohLink`)."""
+
+    overflow: int
+    too_large: int
+    dropped: int
+
+    def poll_commands(self, limit: int) -> list[tuple[str, bytes]]: ...
+    @property
+    def station_alive(self) -> bool | None: ...
+    def send(
+        self, kind: str, msg: protocol.TelemetryBatch | protocol.Status | protocol.Event
+    ) -> bool: ...
+
+
+@dataclass
+class Counters:
+    accepted: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    batches: int = 0
+    status: int = 0
+    events: int = 0
+
+    def reject(self, reason: Reason) -> None:
+        self.rejected[reason.value] = self.rejected.get(reason.value, 0) + 1
+
+
+class _Batch:
+    """The telemetry batch being filled: one small tuple per tick, transposed into columns when
+    the batch is handed over (cheaper per tick than appending to a dozen lists)."""
+
+    __slots__ = ("rows", "tick0", "truth")
+
+    def __init__(self, tick0: int, with_truth: bool) -> None:
+        self.tick0 = tick0
+        self.rows: list[tuple[float, Measurement, Output, int, int, int]] = []
+        self.truth: list[GroundTruth] | None = [] if with_truth else None
+
+
+class DeviceCore:
+    """The loop body; the loop itself (:func:`run`) only adds the timer."""
+
+    def __init__(self, cfg: DeviceConfig, backend: Backend, link: Link, t0: float) -> None:
+        self.cfg = cfg
+        self.backend = backend
+        self.link = link
+        self.params = Params.from_config(cfg.controller)
+        self.dt = 1.0 / cfg.controller.loop_hz
+        self.law = State()
+        self.state = DeviceState.IDLE if cfg.start_mode == "transparent" else DeviceState.ASSISTING
+        self.mode = Mode(cfg.start_mode)
+        self.beta_applied = 0.0
+        self.beta_cmd = cfg.beta_initial
+        self.cmd_key = (0, 0)
+        self.cmd_seq = 0
+        self.last_cmd_t: float | None = None
+        self.t0 = t0
+        self.link_lost_at: float | None = None
+        self.stop_at: float | None = None
+        self.counters = Counters()
+        self.tick = 0
+        self._with_truth = backend.metadata().simulated
+        self._batch = _Batch(0, self._with_truth)
+        self._status_every = max(1, round(cfg.controller.loop_hz / cfg.status_hz))
+        self._event_seq = 0
+        self._status_seq = 0
+        self._batch_seq = 0
+        self.info = backend.metadata()
+        self.work_us: list[float] = []
+
+    # --- commands ---------------------------------------------------------------------------
+
+    def _accept_beta(self, payload: bytes, now: float) -> None:
+        try:
+            cmd = protocol.BETA_COMMAND.decode(payload)
+            c = self.cfg.controller
+            if not c.beta_min <= cmd.beta <= c.beta_max:
+                raise Rejected(
+                    Reason.OUT_OF_RANGE, f"β = {cmd.beta} outside [{c.beta_min}, {c.beta_max}]"
+                )
+            if (cmd.epoch, cmd.seq) <= self.cmd_key:
+                raise Rejected(
+                    Reason.STALE, f"(epoch, seq) {(cmd.epoch, cmd.seq)} ≤ {self.cmd_key}"
+                )
+            if self.mode is not Mode.ADAPTIVE:
+                raise Rejected(Reason.NOT_ACCEPTED, f"β commands are ignored in {self.mode} mode")
+        except Rejected as exc:
+            self.counters.reject(exc.reason)
+            return
+        self.cmd_key = (cmd.epoch, cmd.seq)
+        self.cmd_seq = cmd.seq
+        self.beta_cmd = cmd.beta
+        self.last_cmd_t = now
+        self.link_lost_at = None
+        self.counters.accepted += 1
+
+    def _accept_mode(self, payload: bytes, now: float) -> None:
+        try:
+            cmd = protocol.MODE_COMMAND.decode(payload)
+        except Rejected as exc:
+            self.counters.reject(exc.reason)
+            return
+        self.counters.accepted += 1
+        m = cmd.mode
+        if m is Mode.STOP:
+            self.stop(now, "stop command")
+            return
+        if m is Mode.CLEAR_FAULT:
+            if self.state is DeviceState.FAULT:
+                self.law = clear_fault(self.law)
+                self._set_state(DeviceState.IDLE, now, "fault cleared")
+            return
+        self.mode = m
+        if m is Mode.TRANSPARENT:
+            self._set_state(DeviceState.IDLE, now, "transparent mode")
+        elif self.state is DeviceState.IDLE:
+            self._set_state(DeviceState.ASSISTING, now, f"{m} assistance")
+        if m is Mode.ADAPTIVE:
+            self.last_cmd_t = now  # the command timeout counts from here
+
+    def stop(self, now: float, why: str) -> None:
+        """Stop assisting: always honoured; a fault stays a fault (already zero torque)."""
+        if self.state is not DeviceState.FAULT:
+            self._set_state(DeviceState.STOPPING, now, why)
+            self.stop_at = now
+
+    def _set_state(self, new: DeviceState, now: float, why: str) -> None:
+        if new is not self.state:
+            old = self.state
+            self.state = new
+            level = "error" if new is DeviceState.FAULT else "info"
+            self.event(level, "state", f"{old.name.lower()} → {new.name.lower()}: {why}", now)
+
+    def event(self, level: str, code: str, message: str, now: float) -> None:
+        self._event_seq += 1
+        self.counters.events += 1
+        self.link.send(
+            "events",
+            protocol.Event(
+                seq=self._event_seq,
+                t_mono_s=now,
+                device_id=self.cfg.device_id,
+                level=level,
+                code=code,
+                message=message[:2000],
+            ),
+        )
+
+    # --- watchdog and β target -----------------------------------------------------------------
+
+    def link_ok(self, now: float) -> bool:
+        alive = self.link.station_alive
+        if alive is False:
+            return False
+        if self.mode is Mode.ADAPTIVE and self.state is DeviceState.ASSISTING:
+            since = self.last_cmd_t if self.last_cmd_t is not None else self.t0
+            if now - since > self.cfg.command_timeout_s:
+                return False
+        return True
+
+    def beta_target(self, now: float, ok: bool) -> tuple[float, int]:
+        """Target β and device flags for this tick."""
+        if self.state is not DeviceState.ASSISTING:
+            return 0.0, 0
+        if self.mode is Mode.FIXED:
+            return self.cfg.controller.beta_fixed, 0
+        if ok:
+            return self.beta_cmd, 0
+        if self.link_lost_at is None:
+            self.link_lost_at = now
+            self.event("warn", "link_lost", f"fallback {self.cfg.fallback.value}", now)
+        flags = int(DeviceFlag.FALLBACK | DeviceFlag.LINK_LOST)
+        fb = self.cfg.fallback
+        if fb is Fallback.TRANSPARENT:
+            return 0.0, flags
+        if fb is Fallback.HOLD_THEN_MIN and now - self.link_lost_at >= self.cfg.fallback_hold_s:
+            return self.cfg.controller.beta_min, flags
+        return self.beta_cmd, flags
+
+    # --- one tick ---------------------------------------------------------------------------
+
+    def step(self, now: float) -> None:
+        m = self.backend.read()
+        for kind, payload in self.link.poll_commands(COMMANDS_PER_TICK):
+            if kind == "beta":
+                self._accept_beta(payload, now)
+            else:
+                self._accept_mode(payload, now)
+        ok = self.link_ok(now)
+        target, dflags = self.beta_target(now, ok)
+        if self.link_lost_at is not None and ok:
+            self.link_lost_at = None
+            self.event("info", "link_restored", "link watchdog satisfied again", now)
+        # Slew the applied β toward its target (DeviceConfig.beta_slew_per_s).
+        dmax = self.cfg.beta_slew_per_s * self.dt
+        b = self.beta_applied
+        if b != target:
+            b = target if abs(target - b) <= dmax else b + math.copysign(dmax, target - b)
+            dflags |= DeviceFlag.BETA_RAMP
+        self.beta_applied = b
+        if self.state is DeviceState.ASSISTING and b > 0.0:
+            law_mode = int(LawMode.ASSIST)
+        else:
+            law_mode = int(LawMode.TRANSPARENT)
+        self.law, out = step(self.params, self.law, m, b, self.dt, law_mode)
+        self.backend.write(out.tau_left, out.tau_right)
+        if out.fault and self.state is not DeviceState.FAULT:
+            self._set_state(DeviceState.FAULT, now, f"controller fault bits {out.fault}")
+        if self.state is DeviceState.STOPPING and self.stop_at is not None:
+            quiet = abs(out.tau_left) < 1e-6 and abs(out.tau_right) < 1e-6
+            if quiet or now - self.stop_at > self.cfg.stop_ramp_s:
+                self._set_state(DeviceState.IDLE, now, "stopped")
+                self.stop_at = None
+        self._record(now, m, out, dflags)
+        self.tick += 1
+
+    def _record(self, now: float, m: Measurement, out: Output, dflags: int) -> None:
+        b = self._batch
+        b.rows.append((now - self.t0, m, out, self.cmd_seq, out.flags | dflags, int(self.state)))
+        if b.truth is not None:
+            g = self.backend.truth()
+            if g is not None:
+                b.truth.append(g)
+        if len(b.rows) >= self.cfg.telemetry_batch:
+            self.flush(now)
+
+    def flush(self, now: float) -> None:
+        """Hand the current batch to the link (dropped and counted if the link is backed up)."""
+        b = self._batch
+        rows = b.rows
+        self._batch = _Batch(self.tick, self._with_truth)
+        if not rows:
+            return
+        self._batch_seq += 1
+        truth = None
+        if b.truth is not None and len(b.truth) == len(rows):
+            g = b.truth
+            truth = protocol.Truth(
+                terrain=[x.terrain for x in g],
+                phase_left=[x.phase_left for x in g],
+                phase_right=[x.phase_right for x in g],
+                heel_strike_left=[x.heel_strike_left for x in g],
+                heel_strike_right=[x.heel_strike_right for x in g],
+                human_power_left_w=[x.human_power_left_w for x in g],
+                human_power_right_w=[x.human_power_right_w for x in g],
+                metabolic_w=[x.metabolic_w for x in g],
+            )
+        ms = [r[1] for r in rows]
+        outs = [r[2] for r in rows]
+        msg = protocol.TelemetryBatch(
+            seq=self._batch_seq,
+            t_mono_s=now,
+            device_id=self.cfg.device_id,
+            tick0=b.tick0,
+            t_s=[r[0] for r in rows],
+            q_left=[m.q_left for m in ms],
+            q_right=[m.q_right for m in ms],
+            dq_raw_left=[m.dq_left for m in ms],
+            dq_raw_right=[m.dq_right for m in ms],
+            dq_filt_left=[o.dq_filt_left for o in outs],
+            dq_filt_right=[o.dq_filt_right for o in outs],
+            stance=[o.stance for o in outs],
+            tau_cmd_left=[o.tau_left for o in outs],
+            tau_cmd_right=[o.tau_right for o in outs],
+            tau_applied_left=[m.tau_applied_left for m in ms],
+            tau_applied_right=[m.tau_applied_right for m in ms],
+            beta=[o.beta for o in outs],
+            beta_cmd_seq=[r[3] for r in rows],
+            flags=[r[4] for r in rows],
+            fault=[o.fault for o in outs],
+            state=[r[5] for r in rows],
+            truth=truth,
+        )
+        if self.link.send("telemetry", msg):
+            self.counters.batches += 1
+
+    def status(self, now: float, timer: LoopTimer, cpu_pct: float) -> protocol.Status:
+        st = timer.stats()
+        work = sorted(self.work_us[-2000:]) or [0.0]
+        self._status_seq += 1
+        rejected = dict(self.counters.rejected)
+        if self.link.overflow:
+            rejected["overflow"] = self.link.overflow
+        if self.link.too_large:
+            rejected[Reason.TOO_LARGE.value] = (
+                rejected.get(Reason.TOO_LARGE.value, 0) + self.link.too_large
+            )
+        since = self.last_cmd_t
+        return protocol.Status(
+            seq=self._status_seq,
+            t_mono_s=now,
+            device_id=self.cfg.device_id,
+            state=self.state.name.lower(),
+            mode=self.mode.value,
+            backend=self.info.kind,
+            subject_id=self.info.subject_id,
+            loop=protocol.LoopStats(
+                ticks=st.ticks,
+                late_ticks=st.late_ticks,
+                missed_deadlines=st.missed_deadlines,
+                rate_hz=st.mean_rate_hz,
+                max_lateness_ms=st.max_lateness_s * 1e3,
+                period_err_p50_ms=st.period_error_p50_s * 1e3,
+                period_err_p99_ms=st.period_error_p99_s * 1e3,
+                work_p50_us=work[len(work) // 2],
+                work_p99_us=work[min(len(work) - 1, int(0.99 * len(work)))],
+                cpu_pct=cpu_pct,
+            ),
+            beta_applied=self.beta_applied,
+            beta_target=self.beta_cmd,
+            beta_cmd_seq=self.cmd_seq,
+            commands_accepted=self.counters.accepted,
+            commands_rejected=rejected,
+            telemetry_sent=self.counters.batches,
+            telemetry_dropped=self.link.dropped,
+            link_ok=self.link_lost_at is None,
+            station_alive=bool(self.link.station_alive),
+            command_age_s=None if since is None else now - since,
+            fallback=self.cfg.fallback.value if self.link_lost_at is not None else None,
+            fault=self.law.fault,
+        )
+
+
+def cpu_seconds() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def run_loop(
+    core: DeviceCore,
+    timer: LoopTimer,
+    clock: Clock,
+    *,
+    duration_s: float | None,
+    should_stop: threading.Event,
+) -> None:
+    """The loop: wait for the deadline, do one tick, measure the work; status at ``status_hz``.
+
+    The loop ends after ``duration_s`` of ticks, or when ``should_stop`` is set (signals).
+    """
+    n = None if duration_s is None else round(duration_s * core.cfg.controller.loop_hz)
+    work = core.work_us
+    cpu0, wall0 = cpu_seconds(), time.monotonic()
+    cpu_pct = 0.0
+    stop = should_stop.is_set
+    while not stop() and (n is None or core.tick < n):
+        timer.wait()
+        t = clock.now()
+        core.step(t)
+        work.append((clock.now() - t) * 1e6)
+        if len(work) > 20000:
+            del work[:10000]
+        if core.tick % core._status_every == 0:
+            cpu1, wall1 = cpu_seconds(), time.monotonic()
+            if wall1 > wall0:
+                cpu_pct = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
+            cpu0, wall0 = cpu1, wall1
+            core.link.send("status", core.status(t, timer, cpu_pct))
+    now = clock.now()
+    core.flush(now)
+
+
+def shutdown(core: DeviceCore, timer: LoopTimer, clock: Clock, ticks: int = 25) -> None:
+    """Zero torque out: keep ticking while stopping so the torque slews to zero (50 ms at the
+    default limits), then command exact zeros and close the backend."""
+    core.stop(clock.now(), "shutdown")
+    for _ in range(ticks):
+        timer.wait()
+        core.step(clock.now())
+    core.backend.write(0.0, 0.0)
+    core.backend.close()
+    core.flush(clock.now())

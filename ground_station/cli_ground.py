@@ -1,0 +1,101 @@
+"""``negdamp ground``: the ground station process."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+
+from ground_station.output import write_json
+from ground_station.station import Station
+from shared.config import StationConfig, convert, load_toml
+from shared.errors import NegdampError
+from shared.transport import add_zenoh_arguments, open_session, zenoh_from_args
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE.toml", help="station configuration (TOML)")
+    parser.add_argument("--station-id", help="overrides the configuration's station_id")
+    parser.add_argument("--user", help="user (subject) id: one study per (device, user)")
+    parser.add_argument("--devices", help="device id to tune, or * for all (default *)")
+    parser.add_argument("--study-dir", default="studies", help="Optuna journals (default studies/)")
+    parser.add_argument("--out", help="folder for windows.jsonl, telemetry and the summary")
+    parser.add_argument("--duration", type=float, help="seconds to run (default: until stopped)")
+    parser.add_argument("--summary", metavar="PATH", help="write the summary JSON here at exit")
+    parser.add_argument("--json", metavar="PATH", help="same as --summary")
+    parser.add_argument("--quiet", action="store_true", help="no console status line")
+    add_zenoh_arguments(parser)
+
+
+def load_config(args: argparse.Namespace) -> StationConfig:
+    cfg = load_toml(args.config, StationConfig) if args.config else StationConfig()
+    data = msgspec.to_builtins(cfg)
+    for arg, key in (("station_id", "station_id"), ("user", "user_id"), ("devices", "devices")):
+        if getattr(args, arg):
+            data[key] = getattr(args, arg)
+    data["zenoh"] = msgspec.to_builtins(zenoh_from_args(cfg.zenoh, args))
+    return convert(data, StationConfig, source="command line")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.duration is not None and not args.duration > 0:
+        raise NegdampError(f"--duration must be positive, got {args.duration}")
+    cfg = load_config(args)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    out = Path(args.out) if args.out else None
+    study_dir = Path(args.study_dir)
+    try:
+        study_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise NegdampError(f"cannot create study folder {study_dir}: {exc.strerror}") from None
+    session = open_session(cfg.zenoh)
+    station = Station(cfg, session, study_dir=study_dir, out_dir=out)
+    where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or "default endpoints"
+    print(
+        f"negdamp ground {cfg.station_id}: tuning {cfg.devices!r} for user {cfg.user_id}, "
+        f"zenoh {cfg.zenoh.mode.value} on {where}",
+        file=sys.stderr,
+        flush=True,
+    )
+    t0 = time.monotonic()
+    every = 1.0 if sys.stderr.isatty() else 5.0
+    next_print = t0 + every
+    try:
+        while not stop.is_set():
+            now = time.monotonic()
+            if args.duration is not None and now - t0 >= args.duration:
+                break
+            if station.poll() == 0:
+                time.sleep(0.002)
+            if not args.quiet and now >= next_print:
+                next_print = now + every
+                for tr in station.tracks.values():
+                    print(station.status_line(tr), file=sys.stderr, flush=True)
+        station.poll()
+    finally:
+        summary = station.summary()
+        station.save_telemetry()
+        station.close()
+        session.close()
+    path = args.summary or args.json
+    if path:
+        write_json(path, summary)
+    if out is not None:
+        (out / "station_summary.json").write_text(json.dumps(summary, indent=2))
+    for dev, d in summary["devices"].items():
+        print(
+            f"negdamp ground: {dev}: {d['samples_received']} samples, {d['gaps']} gaps, "
+            f"{d['windows_scored']} windows scored, {d['windows_failed']} failed",
+            file=sys.stderr,
+        )
+    return 0

@@ -1,0 +1,450 @@
+"""The ground station (DESIGN §1, §3): telemetry in, 2 s windows, Optuna ask/tell, β out.
+
+Per device it keeps a :class:`DeviceTrack`: sequence continuity, the current trial and its window,
+and (for the run summary) the telemetry it received. Windows are attributed to a trial by the β the
+device *reports it applied*, not by wall time: after publishing a β the station waits until the
+device's telemetry shows that β applied under that command's sequence number, lets ``settle_s``
+pass (the ramp and the person's response are not scored), then collects ``window_s`` of samples
+with that β. A window that sees a telemetry gap, a fault, a state other than assisting, a
+different β, or almost no hip motion (standing) is failed, never scored as a number (paper §II-B;
+DESIGN §3).
+
+Zenoh delivers into ring channels (never blocking Zenoh's threads); the station's own thread polls
+them, so tuning, publishing and recording never run inside a Zenoh callback.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+import zenoh
+
+from ground_station import features
+from ground_station.tuner import Tuner
+from shared import keys, protocol
+from shared.config import StationConfig
+from shared.protocol import DeviceState, Reason, Rejected
+
+log = logging.getLogger("negdamp.ground")
+
+RESEND_S = 1.0
+"""While waiting for the device to apply a β, re-send the command this often."""
+FIELDS = (
+    "t_s",
+    "q_left",
+    "q_right",
+    "tau_applied_left",
+    "tau_applied_right",
+    "beta",
+    "beta_cmd_seq",
+    "state",
+    "fault",
+)
+
+
+@dataclass
+class Window:
+    trial: int
+    beta: float
+    cmd_seq: int
+    published_at: float
+    resent_at: float
+    phase: str = "wait"  # wait → settle → collect
+    applied_t: float = 0.0
+    q_left: list[float] = field(default_factory=list)
+    q_right: list[float] = field(default_factory=list)
+    t: list[float] = field(default_factory=list)
+    terrain: list[int] = field(default_factory=list)
+
+
+@dataclass
+class DeviceTrack:
+    device_id: str
+    tuner: Tuner
+    last_seq: int = 0
+    samples: int = 0
+    batches: int = 0
+    gaps: int = 0
+    missing_batches: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+    round_trips_s: list[float] = field(default_factory=list)
+    window: Window | None = None
+    windows_scored: int = 0
+    windows_failed: int = 0
+    failed_reasons: dict[str, int] = field(default_factory=dict)
+    last_objective: float | None = None
+    last_status: protocol.Status | None = None
+    alive: bool = True
+    lost_at: float | None = None
+    store: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    window_count: int = 0
+
+
+class Station:
+    """One ground station serving one or many devices."""
+
+    def __init__(
+        self,
+        cfg: StationConfig,
+        session: zenoh.Session,
+        *,
+        study_dir: Path,
+        out_dir: Path | None,
+        clock: Callable[[], float] = time.monotonic,
+        keep_telemetry: bool = True,
+    ) -> None:
+        self.cfg = cfg
+        self.session = session
+        self.study_dir = study_dir
+        self.out_dir = out_dir
+        self.clock = clock
+        self.keep = keep_telemetry
+        self.epoch = int(time.time() * 1000)  # ordering across restarts only (DESIGN §6)
+        self.cmd_seq = 0
+        self.tracks: dict[str, DeviceTrack] = {}
+        self.rejected: dict[str, int] = {}
+        self.fs = 500.0
+        self._telemetry = session.declare_subscriber(
+            keys.ALL_TELEMETRY, zenoh.handlers.RingChannel(20000)
+        )
+        self._status = session.declare_subscriber(keys.ALL_STATUS, zenoh.handlers.RingChannel(1000))
+        self._events = session.declare_subscriber(keys.ALL_EVENTS, zenoh.handlers.RingChannel(1000))
+        self._alive = session.liveliness().declare_subscriber(
+            keys.ALL_DEVICES_ALIVE, zenoh.handlers.RingChannel(1000), history=True
+        )
+        self._token = session.liveliness().declare_token(keys.station_alive(cfg.station_id))
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._windows_file = None
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            self._windows_file = (out_dir / "windows.jsonl").open("ab")
+        self.events: list[protocol.Event] = []
+
+    # --- devices ---------------------------------------------------------------------------
+
+    def _wanted(self, device_id: str) -> bool:
+        return self.cfg.devices in ("*", device_id)
+
+    def _track(self, device_id: str) -> DeviceTrack:
+        tr = self.tracks.get(device_id)
+        if tr is None:
+            t = self.cfg.tuner
+            tuner = Tuner(
+                self.study_dir,
+                device_id,
+                self.cfg.user_id,
+                beta_min=t.beta_min,
+                beta_max=t.beta_max,
+                seed=t.seed,
+                n_startup_trials=t.n_startup_trials,
+            )
+            if not tuner.repaired.clean:
+                log.warning("study %s repaired on resume: %s", tuner.study_name, tuner.repaired)
+            tr = DeviceTrack(device_id=device_id, tuner=tuner)
+            self.tracks[device_id] = tr
+            self._pubs[device_id] = self.session.declare_publisher(
+                keys.cmd_beta(device_id), congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self._pubs[device_id + "/tuner"] = self.session.declare_publisher(
+                keys.tuner_window(device_id)
+            )
+            self._next_trial(tr)
+        return tr
+
+    def _next_trial(self, tr: DeviceTrack) -> None:
+        prop = tr.tuner.ask()
+        self.cmd_seq += 1
+        now = self.clock()
+        tr.window = Window(prop.trial_number, prop.beta, self.cmd_seq, now, now)
+        self._publish_beta(tr)
+
+    def _publish_beta(self, tr: DeviceTrack) -> None:
+        w = tr.window
+        assert w is not None
+        msg = protocol.BetaCommand(
+            seq=w.cmd_seq, t_mono_s=self.clock(), epoch=self.epoch, beta=w.beta, trial=w.trial
+        )
+        self._pubs[tr.device_id].put(protocol.BETA_COMMAND.encode(msg))
+
+    def _finish(
+        self,
+        tr: DeviceTrack,
+        *,
+        objective: float | None,
+        rom: float | None,
+        jerk: float | None,
+        reason: str = "",
+    ) -> None:
+        w = tr.window
+        assert w is not None
+        if objective is not None:
+            tr.tuner.tell(w.trial, objective)
+            tr.windows_scored += 1
+            tr.last_objective = objective
+            state = "scored"
+        else:
+            tr.tuner.fail(w.trial, reason)
+            tr.windows_failed += 1
+            tr.failed_reasons[reason] = tr.failed_reasons.get(reason, 0) + 1
+            state = "failed"
+        t_start = w.t[0] if w.t else w.applied_t
+        t_end = w.t[-1] if w.t else w.applied_t
+        terrain = int(np.bincount(w.terrain).argmax()) if w.terrain else None
+        self._next_trial(tr)
+        tr.window_count += 1
+        rec = protocol.TunerWindow(
+            seq=tr.window_count,
+            t_mono_s=self.clock(),
+            device_id=tr.device_id,
+            station_id=self.cfg.station_id,
+            window=tr.window_count,
+            trial=w.trial,
+            t_start_s=t_start,
+            t_end_s=t_end,
+            beta=w.beta,
+            rom_rad=rom,
+            jerk_rad_s3=jerk,
+            objective=objective,
+            state=state,
+            reason=reason,
+            next_beta=tr.window.beta if tr.window else None,
+            terrain=terrain,
+        )
+        payload = protocol.TUNER_WINDOW.encode(rec)
+        self._pubs[tr.device_id + "/tuner"].put(payload)
+        if self._windows_file is not None:
+            self._windows_file.write(payload + b"\n")
+            self._windows_file.flush()
+
+    # --- telemetry ---------------------------------------------------------------------------
+
+    def _reject(self, reason: Reason) -> None:
+        self.rejected[reason.value] = self.rejected.get(reason.value, 0) + 1
+
+    def on_telemetry(self, sample: zenoh.Sample) -> None:
+        dev = keys.device_of(str(sample.key_expr))
+        if dev is None or not self._wanted(dev):
+            return
+        try:
+            b = protocol.TELEMETRY.decode(sample.payload.to_bytes())
+        except Rejected as exc:
+            self._reject(exc.reason)
+            log.warning("telemetry from %s rejected: %s", dev, exc)
+            return
+        if b.device_id != dev:
+            self._reject(Reason.WRONG_DEVICE)
+            return
+        now = self.clock()
+        tr = self._track(dev)
+        gap = tr.last_seq and b.seq != tr.last_seq + 1
+        if gap:
+            tr.gaps += 1
+            tr.missing_batches += max(0, b.seq - tr.last_seq - 1)
+        tr.last_seq = b.seq
+        tr.batches += 1
+        tr.samples += len(b)
+        tr.latencies_s.append(now - b.t_mono_s)
+        if self.keep:
+            self._store(tr, b)
+        self._advance_window(tr, b, now, bool(gap))
+
+    def _store(self, tr: DeviceTrack, b: protocol.TelemetryBatch) -> None:
+        st = tr.store
+        for name in FIELDS:
+            st.setdefault(name, []).append(np.asarray(getattr(b, name)))
+        st.setdefault("tick", []).append(np.arange(b.tick0, b.tick0 + len(b)))
+        if b.truth is not None:
+            st.setdefault("terrain", []).append(np.asarray(b.truth.terrain, dtype=np.int8))
+
+    def _advance_window(
+        self, tr: DeviceTrack, b: protocol.TelemetryBatch, now: float, gap: bool
+    ) -> None:
+        w = tr.window
+        if w is None:
+            return
+        tcfg = self.cfg.tuner
+        if gap and w.phase != "wait":
+            self._finish(tr, objective=None, rom=None, jerk=None, reason="telemetry gap")
+            return
+        terrain = b.truth.terrain if b.truth is not None else None
+        for i in range(len(b)):
+            w = tr.window
+            assert w is not None
+            t = b.t_s[i]
+            applied = abs(b.beta[i] - w.beta) < 1e-9 and b.beta_cmd_seq[i] == w.cmd_seq
+            if w.phase == "wait":
+                if applied:
+                    w.phase, w.applied_t = "settle", t
+                    tr.round_trips_s.append(now - w.published_at)
+                continue
+            if b.fault[i] or b.state[i] != DeviceState.ASSISTING:
+                self._finish(tr, objective=None, rom=None, jerk=None, reason="device not assisting")
+                return
+            if not applied:
+                self._finish(tr, objective=None, rom=None, jerk=None, reason="β changed in window")
+                return
+            if w.phase == "settle":
+                if t - w.applied_t < tcfg.settle_s:
+                    continue
+                w.phase = "collect"
+            w.t.append(t)
+            w.q_left.append(b.q_left[i])
+            w.q_right.append(b.q_right[i])
+            if terrain is not None:
+                w.terrain.append(terrain[i])
+            if len(w.t) >= round(tcfg.window_s * self.fs):
+                self._score(tr)
+        w = tr.window
+        if w is not None and w.phase == "wait" and now - w.resent_at > RESEND_S:
+            w.resent_at = now
+            self._publish_beta(tr)
+
+    def _score(self, tr: DeviceTrack) -> None:
+        w = tr.window
+        assert w is not None
+        tcfg = self.cfg.tuner
+        f = features.window_features(
+            np.asarray(w.q_left), np.asarray(w.q_right), self.fs, window_s=tcfg.jerk_window_s
+        )
+        if f.rom_rad < self.cfg.min_rom_rad:
+            self._finish(
+                tr, objective=None, rom=f.rom_rad, jerk=f.jerk_rad_s3, reason="standing still"
+            )
+            return
+        obj = features.objective(
+            f.rom_rad, f.jerk_rad_s3, w_rom=tcfg.w_rom_per_rad, w_jerk=tcfg.w_jerk_s3_per_rad
+        )
+        self._finish(tr, objective=obj, rom=f.rom_rad, jerk=f.jerk_rad_s3)
+
+    # --- status, events, liveliness ---------------------------------------------------------
+
+    def on_status(self, sample: zenoh.Sample) -> None:
+        dev = keys.device_of(str(sample.key_expr))
+        if dev is None or not self._wanted(dev):
+            return
+        try:
+            st = protocol.STATUS.decode(sample.payload.to_bytes())
+        except Rejected as exc:
+            self._reject(exc.reason)
+            return
+        self._track(dev).last_status = st
+
+    def on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = protocol.EVENT.decode(sample.payload.to_bytes())
+        except Rejected as exc:
+            self._reject(exc.reason)
+            return
+        self.events.append(ev)
+        log.info("%s %s: %s", ev.device_id, ev.code, ev.message)
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        dev = keys.device_of(str(sample.key_expr))
+        if dev is None or not self._wanted(dev):
+            return
+        tr = self._track(dev)
+        if sample.kind == zenoh.SampleKind.PUT:
+            tr.alive, tr.lost_at = True, None
+        else:
+            tr.alive, tr.lost_at = False, self.clock()
+            w = tr.window
+            if w is not None and w.phase != "wait":
+                # The open window can never complete: fail it now (the next trial waits).
+                self._finish(tr, objective=None, rom=None, jerk=None, reason="device lost")
+
+    def poll(self) -> int:
+        """Handle everything queued; returns how many messages were handled."""
+        n = 0
+        for sub, handler in (
+            (self._alive, self.on_alive),
+            (self._telemetry, self.on_telemetry),
+            (self._status, self.on_status),
+            (self._events, self.on_event),
+        ):
+            while (s := sub.try_recv()) is not None:
+                handler(s)
+                n += 1
+        return n
+
+    def status_line(self, tr: DeviceTrack) -> str:
+        st = tr.last_status
+        rate = f"{st.loop.rate_hz:6.1f} Hz" if st else "   — Hz"
+        late = f"late {100.0 * st.loop.late_ticks / max(1, st.loop.ticks):.2f}%" if st else "late —"
+        beta = f"β {st.beta_applied:.2f}" if st else "β —"
+        f = f"f {tr.last_objective:.4f}" if tr.last_objective is not None else "f —"
+        drops = st.telemetry_dropped if st else 0
+        alive = "" if tr.alive else "  LOST"
+        return (
+            f"{tr.device_id}: {rate}  {late}  {beta}  {f}  windows {tr.windows_scored} "
+            f"scored/{tr.windows_failed} failed  gaps {tr.gaps}  drops {drops}{alive}"
+        )
+
+    # --- ending ---------------------------------------------------------------------------
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "station_id": self.cfg.station_id,
+            "rejected": self.rejected,
+            "devices": {},
+        }
+        for dev, tr in self.tracks.items():
+            lat = np.asarray(tr.latencies_s) * 1e3
+            rtt = np.asarray(tr.round_trips_s) * 1e3
+            out["devices"][dev] = {
+                "samples_received": tr.samples,
+                "batches_received": tr.batches,
+                "gaps": tr.gaps,
+                "missing_batches": tr.missing_batches,
+                "windows_scored": tr.windows_scored,
+                "windows_failed": tr.windows_failed,
+                "failed_reasons": tr.failed_reasons,
+                "trials": len(tr.tuner.history()),
+                "study": tr.tuner.study_name,
+                "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
+                "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+                "round_trip_ms_p50": float(np.percentile(rtt, 50)) if rtt.size else None,
+                "round_trip_ms_p99": float(np.percentile(rtt, 99)) if rtt.size else None,
+                "round_trip_ms_max": float(rtt.max()) if rtt.size else None,
+                "best": msgspec.to_builtins(tr.tuner.best()) if tr.tuner.best() else None,
+                "last_status": msgspec.to_builtins(tr.last_status) if tr.last_status else None,
+            }
+        return out
+
+    def save_telemetry(self) -> list[Path]:
+        """Write what was received per device as ``telemetry_<device>.npz`` (the run summary's
+        input; recordings proper are MCAP, with the recording issue)."""
+        paths: list[Path] = []
+        if self.out_dir is None:
+            return paths
+        for dev, tr in self.tracks.items():
+            if not tr.store:
+                continue
+            arrays = {k: np.concatenate(v) for k, v in tr.store.items()}
+            p = self.out_dir / f"telemetry_{dev}.npz"
+            np.savez_compressed(p, **arrays)  # type: ignore[arg-type]
+            paths.append(p)
+        return paths
+
+    def close(self) -> None:
+        for sub in (self._telemetry, self._status, self._events, self._alive):
+            sub.undeclare()
+        for pub in self._pubs.values():
+            pub.undeclare()
+        self._token.undeclare()
+        for tr in self.tracks.values():
+            tr.tuner.close()
+        if self._windows_file is not None:
+            self._windows_file.close()
+
+
+def print_status(station: Station, stream: Any = sys.stderr) -> None:
+    for tr in station.tracks.values():
+        print(station.status_line(tr), file=stream, flush=True)

@@ -1,0 +1,84 @@
+"""Every Zenoh key expression negdamp uses, in one place (DESIGN §6).
+
+    negdamp/<device_id>/telemetry        TelemetryBatch   device → ground (about 50 Hz, 10 samples)
+    negdamp/<device_id>/status           Status           device → ground (5 Hz)
+    negdamp/<device_id>/events           Event            device → ground
+    negdamp/<device_id>/cmd/beta         BetaCommand      ground → device
+    negdamp/<device_id>/cmd/mode         ModeCommand      ground → device
+    negdamp/<device_id>/tuner/window     TunerWindow      ground → anyone (one per 2 s window)
+    negdamp/<device_id>/config           queryable: the device's configuration (JSON)
+    negdamp/<device_id>/alive            liveliness token of the device
+    negdamp/_station/<station_id>/alive  liveliness token of a ground station
+
+A device id is 1–64 characters of letters, digits, ``_``, ``.``, ``-`` (no ``/`` or wildcards).
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "negdamp"
+STATION_SEGMENT = "_station"
+_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+
+
+def check_id(kind: str, value: str) -> str:
+    """Return ``value`` if it is a valid id, else raise ValueError naming ``kind``."""
+    if not _ID.match(value):
+        raise ValueError(
+            f"{kind} {value!r} is not a valid id (1–64 of A-Z a-z 0-9 _ . -, starting with a "
+            "letter or digit)"
+        )
+    return value
+
+
+def telemetry(device_id: str) -> str:
+    return f"{ROOT}/{device_id}/telemetry"
+
+
+def status(device_id: str) -> str:
+    return f"{ROOT}/{device_id}/status"
+
+
+def events(device_id: str) -> str:
+    return f"{ROOT}/{device_id}/events"
+
+
+def cmd_beta(device_id: str) -> str:
+    return f"{ROOT}/{device_id}/cmd/beta"
+
+
+def cmd_mode(device_id: str) -> str:
+    return f"{ROOT}/{device_id}/cmd/mode"
+
+
+def tuner_window(device_id: str) -> str:
+    return f"{ROOT}/{device_id}/tuner/window"
+
+
+def config(device_id: str) -> str:
+    return f"{ROOT}/{device_id}/config"
+
+
+def device_alive(device_id: str) -> str:
+    return f"{ROOT}/{device_id}/alive"
+
+
+def station_alive(station_id: str) -> str:
+    return f"{ROOT}/{STATION_SEGMENT}/{station_id}/alive"
+
+
+ALL = f"{ROOT}/**"
+ALL_TELEMETRY = f"{ROOT}/*/telemetry"
+ALL_STATUS = f"{ROOT}/*/status"
+ALL_EVENTS = f"{ROOT}/*/events"
+ALL_DEVICES_ALIVE = f"{ROOT}/*/alive"
+ALL_STATIONS_ALIVE = f"{ROOT}/{STATION_SEGMENT}/*/alive"
+
+
+def device_of(key: str) -> str | None:
+    """The device id in a ``negdamp/<device_id>/…`` key, or None if the key is not one."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != ROOT or parts[1] == STATION_SEGMENT:
+        return None
+    return parts[1] if _ID.match(parts[1]) else None

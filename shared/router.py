@@ -1,0 +1,62 @@
+"""``negdamp router``: a Zenoh router (a Python Zenoh session in router mode).
+
+For multi-host setups: devices and ground stations connect to it as clients. Endpoints come from
+``--listen``/``--connect`` or a TOML file with a ``[zenoh]`` table (:class:`ZenohConfig`), and a
+full Zenoh JSON5 file (``--zenoh-config``) carries TLS, authentication and access control.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from typing import Any
+
+import msgspec
+
+from shared.config import ZenohConfig, ZenohMode, _Config, convert, load_toml
+from shared.errors import NegdampError
+from shared.transport import add_zenoh_arguments, open_session
+
+
+class RouterConfig(_Config, frozen=True):
+    zenoh: ZenohConfig = msgspec.field(
+        default_factory=lambda: ZenohConfig(mode=ZenohMode.ROUTER, listen=["tcp/0.0.0.0:7447"])
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE.toml", help="router configuration (TOML)")
+    parser.add_argument("--duration", type=float, help="seconds to run (default: until stopped)")
+    add_zenoh_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_toml(args.config, RouterConfig) if args.config else RouterConfig()
+    data: dict[str, Any] = msgspec.to_builtins(cfg.zenoh)
+    data["mode"] = "router"
+    if args.listen:
+        data["listen"] = args.listen
+    if args.connect:
+        data["connect"] = args.connect
+    if args.zenoh_config:
+        data["config_file"] = args.zenoh_config
+    if args.zenoh_mode and args.zenoh_mode != "router":
+        raise NegdampError("negdamp router always runs in router mode")
+    zcfg = convert(data, ZenohConfig, source="command line")
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    session = open_session(zcfg)
+    print(
+        f"negdamp router: listening on {', '.join(zcfg.listen) or 'defaults'}"
+        f"{'; connected to ' + ', '.join(zcfg.connect) if zcfg.connect else ''}",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        stop.wait(args.duration)
+    finally:
+        session.close()
+    return 0

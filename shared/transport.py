@@ -1,0 +1,81 @@
+"""Opening Zenoh sessions from :class:`shared.config.ZenohConfig`, with errors one can act on."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import zenoh
+
+from shared.config import ZenohConfig, convert
+from shared.errors import NegdampError
+
+
+def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
+    """A ``zenoh.Config``: the file (if any) first, then mode, endpoints and scouting on top."""
+    if cfg.config_file:
+        path = Path(cfg.config_file)
+        if not path.is_file():
+            raise NegdampError(f"Zenoh configuration {path}: no such file")
+        try:
+            zc = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            raise NegdampError(f"Zenoh configuration {path}: {exc}") from None
+    else:
+        zc = zenoh.Config()
+    zc.insert_json5("mode", json.dumps(cfg.mode.value))
+    if cfg.listen:
+        zc.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    if cfg.connect:
+        zc.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    return zc
+
+
+def open_session(cfg: ZenohConfig) -> zenoh.Session:
+    """Open the session or raise :class:`NegdampError` saying which endpoint failed."""
+    try:
+        return zenoh.open(zenoh_config(cfg))
+    except zenoh.ZError as exc:
+        where = ", ".join(cfg.listen + cfg.connect) or "default endpoints"
+        raise NegdampError(
+            f"cannot open a Zenoh {cfg.mode.value} session on {where}: {exc}"
+        ) from None
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--listen``, ``--connect``, ``--zenoh-mode``, ``--zenoh-config`` (every process)."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="listen on this endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="connect to this endpoint (repeatable)",
+    )
+    g.add_argument("--zenoh-mode", choices=["peer", "client", "router"], help="default: peer")
+    g.add_argument("--zenoh-config", metavar="FILE", help="a full Zenoh JSON5 configuration")
+
+
+def zenoh_from_args(base: ZenohConfig, args: argparse.Namespace) -> ZenohConfig:
+    changes: dict[str, Any] = {}
+    if args.listen:
+        changes["listen"] = args.listen
+    if args.connect:
+        changes["connect"] = args.connect
+    if args.zenoh_mode:
+        changes["mode"] = args.zenoh_mode
+    if args.zenoh_config:
+        changes["config_file"] = args.zenoh_config
+    data = msgspec.to_builtins(base) | changes
+    return convert(data, ZenohConfig, source="command line")
