@@ -35,6 +35,9 @@ from shared.config import DeviceConfig, Fallback
 from shared.protocol import DeviceFlag, DeviceState, Mode, Reason, Rejected
 
 COMMANDS_PER_TICK = 16
+OVERRUN_EVENT_S = 0.005
+"""A wake-up this late is reported as an event (the first ``MAX_OVERRUN_EVENTS`` of a run)."""
+MAX_OVERRUN_EVENTS = 50
 
 
 class Link(Protocol):
@@ -255,6 +258,8 @@ class DeviceCore:
 
     def _record(self, now: float, m: Measurement, out: Output, dflags: int) -> None:
         b = self._batch
+        if not b.rows:
+            b.tick0 = self.tick
         b.rows.append((now - self.t0, m, out, self.cmd_seq, out.flags | dflags, int(self.state)))
         if b.truth is not None:
             g = self.backend.truth()
@@ -267,7 +272,7 @@ class DeviceCore:
         """Hand the current batch to the link (dropped and counted if the link is backed up)."""
         b = self._batch
         rows = b.rows
-        self._batch = _Batch(self.tick, self._with_truth)
+        self._batch = _Batch(0, self._with_truth)
         if not rows:
             return
         self._batch_seq += 1
@@ -382,9 +387,13 @@ def run_loop(
     cpu0, wall0 = cpu_seconds(), time.monotonic()
     cpu_pct = 0.0
     stop = should_stop.is_set
+    overruns = 0
     while not stop() and (n is None or core.tick < n):
-        timer.wait()
+        late = timer.wait()
         t = clock.now()
+        if late > OVERRUN_EVENT_S and overruns < MAX_OVERRUN_EVENTS:
+            overruns += 1
+            core.event("warn", "overrun", f"tick {core.tick} woke {late * 1e3:.1f} ms late", t)
         core.step(t)
         work.append((clock.now() - t) * 1e6)
         if len(work) > 20000:

@@ -178,6 +178,7 @@ def build_summary(out: Path, endpoint: str, wall_s: float) -> dict[str, Any]:
         "latency_ms_p99": g.get("latency_ms_p99"),
         "round_trip_ms_p50": g.get("round_trip_ms_p50"),
         "round_trip_ms_p99": g.get("round_trip_ms_p99"),
+        "round_trip_ms_max": g.get("round_trip_ms_max"),
         "best_beta": (g.get("best") or {}).get("beta"),
         "terrains": [],
     }

@@ -123,9 +123,11 @@ class Station:
         self._token = session.liveliness().declare_token(keys.station_alive(cfg.station_id))
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._windows_file = None
+        self._events_file = None
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             self._windows_file = (out_dir / "windows.jsonl").open("ab")
+            self._events_file = (out_dir / "events.jsonl").open("ab")
         self.events: list[protocol.Event] = []
 
     # --- devices ---------------------------------------------------------------------------
@@ -345,6 +347,9 @@ class Station:
             return
         self.events.append(ev)
         log.info("%s %s: %s", ev.device_id, ev.code, ev.message)
+        if self._events_file is not None:
+            self._events_file.write(sample.payload.to_bytes() + b"\n")
+            self._events_file.flush()
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         dev = keys.device_of(str(sample.key_expr))
@@ -441,8 +446,9 @@ class Station:
         self._token.undeclare()
         for tr in self.tracks.values():
             tr.tuner.close()
-        if self._windows_file is not None:
-            self._windows_file.close()
+        for f in (self._windows_file, self._events_file):
+            if f is not None:
+                f.close()
 
 
 def print_status(station: Station, stream: Any = sys.stderr) -> None:

@@ -1,0 +1,163 @@
+"""The device's loop body on a fake clock: state machine, β intake, watchdog and fallback."""
+
+from __future__ import annotations
+
+import msgspec
+import pytest
+
+from device.backends.sim import SimBackend
+from device.runtime import COMMANDS_PER_TICK, DeviceCore
+from device.timing import FakeClock, LoopTimer
+from shared import protocol
+from shared.config import DeviceConfig, SubjectConfig, default_course
+from shared.protocol import DeviceFlag, DeviceState
+
+DT = 0.002
+
+
+class InTestLink:
+    """The loop's view of the network, driven by the test (the real link runs in test_system)."""
+
+    def __init__(self) -> None:
+        self.overflow = 0
+        self.too_large = 0
+        self.dropped = 0
+        self.alive: bool | None = True
+        self.inbox: list[tuple[str, bytes]] = []
+        self.sent: list[tuple[str, msgspec.Struct]] = []
+
+    def poll_commands(self, limit: int) -> list[tuple[str, bytes]]:
+        out, self.inbox = self.inbox[:limit], self.inbox[limit:]
+        return out
+
+    @property
+    def station_alive(self) -> bool | None:
+        return self.alive
+
+    def send(self, kind: str, msg: msgspec.Struct) -> bool:
+        self.sent.append((kind, msg))
+        return True
+
+
+def make(**cfg: object) -> tuple[DeviceCore, InTestLink]:
+    subject = SubjectConfig(subject_id="t", height_m=1.73, mass_kg=65.8)
+    backend = SimBackend(subject, default_course(), seed=1)
+    link = InTestLink()
+    core = DeviceCore(msgspec.convert(cfg, DeviceConfig), backend, link, 0.0)
+    return core, link
+
+
+def beta_cmd(seq: int, beta: float, epoch: int = 1) -> tuple[str, bytes]:
+    msg = protocol.BetaCommand(seq=seq, t_mono_s=0.0, epoch=epoch, beta=beta)
+    return "beta", protocol.BETA_COMMAND.encode(msg)
+
+
+def mode_cmd(seq: int, mode: str) -> tuple[str, bytes]:
+    msg = protocol.ModeCommand(seq=seq, t_mono_s=0.0, epoch=1, mode=protocol.Mode(mode))
+    return "mode", protocol.MODE_COMMAND.encode(msg)
+
+
+def run(core: DeviceCore, seconds: float) -> None:
+    for _ in range(round(seconds / DT)):
+        core.step(core.tick * DT)
+
+
+def test_beta_command_is_applied_through_the_slew_and_acknowledged() -> None:
+    core, link = make()
+    run(core, 0.1)
+    assert core.beta_applied == pytest.approx(DeviceConfig().beta_initial)
+    link.inbox.append(beta_cmd(1, 2.5))
+    core.step(core.tick * DT)
+    assert core.cmd_seq == 1
+    # 100 /s: 0.75 of change takes 7.5 ms = 4 ticks after the first.
+    run(core, 0.008)
+    assert core.beta_applied == 2.5
+    run(core, 0.02)  # a telemetry batch (10 ticks) later, the acknowledgement is on the wire
+    tel = [m for k, m in link.sent if k == "telemetry"]
+    assert isinstance(tel[-1], protocol.TelemetryBatch)
+    assert tel[-1].beta_cmd_seq[-1] == 1
+
+
+def test_fallback_holds_then_ramps_to_beta_min_when_the_station_dies() -> None:
+    core, link = make(fallback="hold_then_min", fallback_hold_s=0.5)
+    link.inbox.append(beta_cmd(1, 2.2))
+    run(core, 1.0)
+    assert core.beta_applied == 2.2
+    link.alive = False  # the station's liveliness token went away
+    run(core, 0.4)
+    assert core.beta_applied == 2.2  # holding
+    run(core, 0.2)
+    assert core.beta_applied == 1.0  # then β_min
+    st = core.status(core.tick * DT, _timer(), 0.0)
+    assert st.fallback == "hold_then_min"
+    assert not st.link_ok
+    flags = [f for k, m in link.sent if k == "telemetry" for f in m.flags]  # type: ignore[attr-defined]
+    assert flags[-1] & DeviceFlag.FALLBACK
+    assert any(k == "events" and m.code == "link_lost" for k, m in link.sent)  # type: ignore[attr-defined]
+    # A station comes back and commands again: the fallback ends.
+    link.alive = True
+    link.inbox.append(beta_cmd(2, 1.8, epoch=2))
+    run(core, 0.1)
+    assert core.beta_applied == 1.8
+    assert core.link_lost_at is None
+
+
+def test_transparent_fallback_drops_assistance() -> None:
+    core, link = make(fallback="transparent")
+    link.inbox.append(beta_cmd(1, 2.0))
+    run(core, 2.0)
+    link.alive = False
+    run(core, 0.1)
+    assert core.beta_applied == 0.0
+    tel = [m for k, m in link.sent if k == "telemetry"]
+    assert all(t == 0.0 for t in tel[-1].tau_cmd_left)  # type: ignore[attr-defined]
+
+
+def test_command_timeout_counts_as_a_lost_link_in_adaptive_mode() -> None:
+    core, link = make(command_timeout_s=1.0, fallback_hold_s=0.0)
+    link.alive = None  # no station ever seen: only the command age can tell
+    run(core, 0.9)
+    assert core.link_lost_at is None
+    run(core, 0.2)
+    assert core.link_lost_at is not None
+    assert core.beta_applied == 1.0
+
+
+def test_stop_always_works_and_fault_needs_clearing() -> None:
+    core, link = make()
+    run(core, 0.5)
+    link.inbox.append(mode_cmd(1, "stop"))
+    run(core, 0.2)
+    assert core.state is DeviceState.IDLE
+    link.inbox.append(mode_cmd(2, "adaptive"))
+    run(core, 0.1)
+    assert core.state is DeviceState.ASSISTING
+    core.law = core.law._replace(fault=1)  # a latched controller fault
+    run(core, 0.01)
+    assert core.state is DeviceState.FAULT
+    link.inbox.append(mode_cmd(3, "stop"))
+    run(core, 0.05)
+    assert core.state is DeviceState.FAULT  # stop does not clear a fault: torque is already zero
+    link.inbox.append(mode_cmd(4, "clear_fault"))
+    run(core, 0.01)
+    assert core.state is DeviceState.IDLE
+
+
+def test_fixed_mode_ignores_the_tuner() -> None:
+    core, link = make(start_mode="fixed")
+    link.inbox.append(beta_cmd(1, 1.2))
+    run(core, 0.2)
+    assert core.beta_applied == DeviceConfig().controller.beta_fixed
+    assert core.counters.rejected == {"not_accepted_in_state": 1}
+
+
+def test_command_intake_is_bounded_per_tick() -> None:
+    core, link = make()
+    link.inbox.extend(beta_cmd(i + 1, 1.5) for i in range(5 * COMMANDS_PER_TICK))
+    core.step(0.0)
+    assert len(link.inbox) == 4 * COMMANDS_PER_TICK
+    assert core.counters.accepted == COMMANDS_PER_TICK
+
+
+def _timer() -> LoopTimer:
+    return LoopTimer(DT, clock=FakeClock())

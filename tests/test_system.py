@@ -1,0 +1,274 @@
+"""The two-process system over real Zenoh on loopback (issue: the heart of the mission)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+from pathlib import Path
+
+import pytest
+
+from shared import keys, protocol
+from shared.protocol import DeviceFlag
+from tests.conftest import negdamp
+from tests.system import (
+    Observer,
+    Proc,
+    endpoint,
+    free_port,
+    processes,
+    wait_for,
+    wait_listening,
+    windows,
+)
+
+pytestmark = pytest.mark.slow
+
+
+def test_demo_tunes_over_zenoh_for_30_s(tmp_path: Path) -> None:
+    proc = negdamp(
+        "demo",
+        "--duration",
+        "30",
+        "--out",
+        str(tmp_path / "d"),
+        "--json",
+        str(tmp_path / "s.json"),
+        timeout=180,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["windows_scored"] >= 8, s
+    # Every telemetry sample the device sent arrived, in sequence.
+    assert s["samples_sent"] == s["ticks"]
+    assert s["samples_received"] == s["samples_sent"]
+    assert s["telemetry_gaps"] == 0
+    assert s["telemetry_dropped_batches"] == 0
+    # Each new β is applied within 100 ms of its publication: publication → the device's own
+    # telemetry showing it applied under that command's sequence number (an upper bound).
+    assert s["round_trip_ms_max"] is not None
+    assert s["round_trip_ms_max"] <= 100.0, s
+    assert s["commands_accepted"] >= s["windows_scored"]
+    assert s["commands_rejected"] == {}
+    assert abs(s["mean_rate_hz"] - 500.0) < 2.5
+    # The printed summary is the JSON's.
+    assert f"windows scored {s['windows_scored']}" in proc.stdout
+    tuned = windows(tmp_path / "d" / "ground" / "windows.jsonl")
+    scored = [w for w in tuned if w["state"] == "scored"]
+    assert len(scored) == s["windows_scored"]
+    for w in scored:
+        assert 1.0 <= w["beta"] <= 2.5
+        assert math.isfinite(w["objective"])
+        assert w["t_end_s"] - w["t_start_s"] == pytest.approx(2.0, abs=0.01)
+
+
+def _device(procs: list[Proc], tmp: Path, listen: int, duration: float, *extra: str) -> Proc:
+    p = Proc(
+        [
+            "device",
+            "--listen",
+            endpoint(listen),
+            "--duration",
+            str(duration),
+            "--summary",
+            str(tmp / "device.json"),
+            *extra,
+        ],
+        tmp / "device.log",
+    )
+    procs.append(p)
+    wait_listening(listen)
+    return p
+
+
+def _ground(procs: list[Proc], tmp: Path, connect: int, name: str) -> Proc:
+    out = tmp / name
+    p = Proc(
+        [
+            "ground",
+            "--connect",
+            endpoint(connect),
+            "--out",
+            str(out),
+            "--study-dir",
+            str(tmp / "studies"),
+            "--quiet",
+        ],
+        tmp / f"{name}.log",
+    )
+    procs.append(p)
+    return p
+
+
+def test_ground_station_killed_device_falls_back_and_study_resumes(tmp_path: Path) -> None:
+    port = free_port()
+    with processes() as procs:
+        dev = _device(procs, tmp_path, port, 60.0)
+        obs = Observer(endpoint(port))
+        try:
+            g1 = _ground(procs, tmp_path, port, "ground1")
+            wait_for(
+                "three accepted β commands",
+                lambda: (st := obs.last_status()) and st.commands_accepted >= 3,
+                40.0,
+            )
+            before = windows(tmp_path / "ground1" / "windows.jsonl")
+            assert before, "the first station scored no window"
+            accepted_before = obs.last_status().commands_accepted  # type: ignore[union-attr]
+            g1.kill9()
+            t_kill = time.monotonic()
+
+            # The device notices and applies its fallback (hold 0.5 s, then β_min) within 1.5 s.
+            def fallback_applied() -> float | None:
+                obs.pump()
+                for t, b in obs.batches:
+                    if t >= t_kill and b.flags[-1] & DeviceFlag.FALLBACK and b.beta[-1] == 1.0:
+                        return t
+                return None
+
+            t_fb = wait_for("the fallback β = β_min in telemetry", fallback_applied, 5.0)
+            assert t_fb - t_kill <= 1.5
+            time.sleep(2.0)  # bounded: let the outage show in the loop statistics
+            st = obs.last_status()
+            assert st is not None
+            assert st.fallback == "hold_then_min"
+            assert not st.link_ok
+            assert abs(st.loop.rate_hz - 500.0) < 2.5
+            # The loop kept its rate through the outage: no sequence gap, no tick missing.
+            seqs = [b.seq for _, b in obs.batches]
+            assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+            ticks = [b.tick0 for _, b in obs.batches]
+            assert all(b - a == 10 for a, b in itertools.pairwise(ticks))
+
+            # A restarted station resumes the same study: trial numbers continue.
+            _ground(procs, tmp_path, port, "ground2")
+            wait_for(
+                "the restarted station's commands",
+                lambda: (
+                    (s := obs.last_status()) and s.commands_accepted > accepted_before and s.link_ok
+                ),
+                30.0,
+            )
+            after = wait_for(
+                "a window of the restarted station",
+                lambda: windows(tmp_path / "ground2" / "windows.jsonl"),
+                30.0,
+            )
+            assert min(int(w["trial"]) for w in after) > max(int(w["trial"]) for w in before)
+            assert dev.alive()
+        finally:
+            obs.close()
+
+
+def _raw_beta(seq: int, beta: object, v: int = 1, epoch: int = 1) -> bytes:
+    return json.dumps({"v": v, "seq": seq, "t_mono_s": 1.0, "epoch": epoch, "beta": beta}).encode()
+
+
+def test_bad_beta_commands_are_rejected_counted_and_never_applied(tmp_path: Path) -> None:
+    port = free_port()
+    with processes() as procs:
+        _device(procs, tmp_path, port, 60.0)
+        obs = Observer(endpoint(port))
+        try:
+            wait_for("device status", obs.last_status, 20.0)
+            pub = obs.publisher(keys.cmd_beta("exo1"))
+            good = protocol.BETA_COMMAND.encode(
+                protocol.BetaCommand(seq=10, t_mono_s=1.0, epoch=1, beta=2.0)
+            )
+            pub.put(good)
+            wait_for(
+                "the good command",
+                lambda: (s := obs.last_status()) and s.commands_accepted == 1,
+                10.0,
+            )
+            bad = {
+                "malformed": [
+                    b'{"v":1,"seq":11,"t_mono_s":1,"epoch":1,"beta":NaN}',
+                    _raw_beta(19, math.inf),  # json writes Infinity: not JSON
+                    good[: len(good) // 2],
+                ],
+                "out_of_range": [
+                    b'{"v":1,"seq":12,"t_mono_s":1,"epoch":1,"beta":1e999}',
+                    _raw_beta(13, 1e9),
+                    _raw_beta(14, -1.0),
+                    _raw_beta(15, 2.6),
+                    _raw_beta(16, 0.5),
+                ],
+                "schema": [_raw_beta(17, "2.0"), b'["beta", 2]'],
+                "unknown_version": [_raw_beta(18, 2.0, v=2)],
+                "stale": [_raw_beta(5, 1.5), _raw_beta(10, 1.2)],
+                "too_large": [b"x" * 10_000_000],
+            }
+            for payloads in bad.values():
+                for p in payloads:
+                    pub.put(p)
+            flood = 10_000
+            for i in range(flood):
+                pub.put(_raw_beta(100 + i, 1e9))  # out of range, or dropped as overflow
+            expected = sum(len(v) for v in bad.values()) + flood
+
+            def all_counted() -> protocol.Status | None:
+                s = obs.last_status()
+                return s if s and sum(s.commands_rejected.values()) >= expected else None
+
+            st = wait_for("every rejection counted", all_counted, 30.0)
+            rej = st.commands_rejected
+            for reason, payloads in bad.items():
+                if reason != "out_of_range":
+                    assert rej.get(reason, 0) == len(payloads), (reason, rej)
+            assert rej["out_of_range"] + rej.get("overflow", 0) == len(bad["out_of_range"]) + flood
+            assert sum(rej.values()) == expected
+            assert st.commands_accepted == 1
+            assert st.beta_target == 2.0
+            time.sleep(1.0)
+            obs.pump()
+            betas = [x for _, b in obs.batches for x in b.beta]
+            assert betas
+            assert all(1.0 <= x <= 2.5 for x in betas if x > 0.0)
+            assert max(betas) <= 2.0 + 1e-12
+            st = obs.last_status()
+            assert st is not None
+            assert abs(st.loop.rate_hz - 500.0) < 2.5
+            assert st.state == "assisting"
+        finally:
+            obs.close()
+
+
+def test_device_and_station_as_clients_of_a_router(tmp_path: Path) -> None:
+    port = free_port()
+    with processes() as procs:
+        procs.append(Proc(["router", "--listen", endpoint(port)], tmp_path / "router.log"))
+        wait_listening(port)
+        client = ["--zenoh-mode", "client", "--connect", endpoint(port)]
+        procs.append(
+            Proc(
+                [
+                    "ground",
+                    *client,
+                    "--out",
+                    str(tmp_path / "g"),
+                    "--quiet",
+                    "--study-dir",
+                    str(tmp_path / "studies"),
+                ],
+                tmp_path / "g.log",
+            )
+        )
+        dev = Proc(
+            ["device", *client, "--duration", "14", "--summary", str(tmp_path / "device.json")],
+            tmp_path / "device.log",
+        )
+        procs.append(dev)
+        assert dev.p.wait(60) == 0, dev.output()
+        scored = wait_for(
+            "windows through the router",
+            lambda: [
+                w for w in windows(tmp_path / "g" / "windows.jsonl") if w["state"] == "scored"
+            ],
+            5.0,
+        )
+        assert len(scored) >= 3
+        summary = json.loads((tmp_path / "device.json").read_text())
+        assert summary["commands_accepted"] >= 4
