@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint format typecheck pytest bench lock clean
+.PHONY: install demo test lint format typecheck pytest bench bench-deps lock clean
 
 install: $(STAMP)
 
@@ -35,7 +35,13 @@ pytest: install
 
 test: lint typecheck pytest
 
-bench: install
+# cyclictest (Debian's rt-tests) measures the machine's own timer latency: the floor the device
+# loop is compared against. Installed when missing (root, apt); the bench runs without it too.
+bench-deps:
+	@command -v cyclictest >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq rt-tests) \
+		|| echo "warning: could not install rt-tests (cyclictest); the bench will say so"
+
+bench: install bench-deps
 	$(BIN)/negdamp bench
 
 # Regenerate the pinned lock file from pyproject.toml (needs network access to the package index).

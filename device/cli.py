@@ -15,7 +15,7 @@ import msgspec
 
 from device.backends import BACKENDS, BackendOptions
 from device.link import ZenohLink
-from device.runtime import DeviceCore, run_loop, shutdown
+from device.runtime import DeviceCore, cpu_seconds, run_loop, shutdown
 from device.timing import LoopTimer, MonotonicClock
 from shared.config import (
     CourseConfig,
@@ -87,6 +87,7 @@ def run_cmd(args: argparse.Namespace) -> int:
     )
     timer = LoopTimer(1.0 / cfg.controller.loop_hz, clock=clock)
     core = DeviceCore(cfg, backend, link, clock.now())
+    cpu0 = cpu_seconds()
     where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or "default endpoints"
     print(
         f"negdamp device {cfg.device_id}: {backend.metadata().description}; "
@@ -118,6 +119,7 @@ def run_cmd(args: argparse.Namespace) -> int:
         "work_us_p50": final.loop.work_p50_us,
         "work_us_p99": final.loop.work_p99_us,
         "wall_s": time.monotonic() - core.t0,
+        "cpu_pct": 100.0 * (cpu_seconds() - cpu0) / max(1e-9, time.monotonic() - core.t0),
     }
     if args.summary:
         Path(args.summary).write_text(json.dumps(summary, indent=2))

@@ -15,7 +15,7 @@ import contextlib
 import logging
 import queue
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import msgspec
@@ -30,6 +30,7 @@ COMMAND_QUEUE = 1024
 
 Command = tuple[str, bytes]
 """(``"beta"`` | ``"mode"``, raw payload)."""
+_NONE: tuple[Command, ...] = ()
 
 
 class ZenohLink:
@@ -113,8 +114,10 @@ class ZenohLink:
 
     # --- what the loop calls -------------------------------------------------------------------
 
-    def poll_commands(self, limit: int) -> list[Command]:
+    def poll_commands(self, limit: int) -> Sequence[Command]:
         """Up to ``limit`` raw commands, oldest first (bounded work per tick)."""
+        if not self._commands:
+            return _NONE
         out: list[Command] = []
         pop = self._commands.popleft
         while self._commands and len(out) < limit:

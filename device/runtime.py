@@ -19,10 +19,12 @@ arrived for ``command_timeout_s``. Then ``hold_then_min`` keeps the last β for
 
 from __future__ import annotations
 
+import gc
 import math
 import resource
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -35,6 +37,9 @@ from shared.config import DeviceConfig, Fallback
 from shared.protocol import DeviceFlag, DeviceState, Mode, Reason, Rejected
 
 COMMANDS_PER_TICK = 16
+_ASSIST = int(LawMode.ASSIST)
+_TRANSPARENT = int(LawMode.TRANSPARENT)
+_BETA_RAMP = int(DeviceFlag.BETA_RAMP)
 OVERRUN_EVENT_S = 0.005
 """A wake-up this late is reported as an event (the first ``MAX_OVERRUN_EVENTS`` of a run)."""
 MAX_OVERRUN_EVENTS = 50
@@ -47,7 +52,7 @@ class Link(Protocol):
     too_large: int
     dropped: int
 
-    def poll_commands(self, limit: int) -> list[tuple[str, bytes]]: ...
+    def poll_commands(self, limit: int) -> Sequence[tuple[str, bytes]]: ...
     @property
     def station_alive(self) -> bool | None: ...
     def send(
@@ -109,6 +114,9 @@ class DeviceCore:
         self._batch_seq = 0
         self.info = backend.metadata()
         self.work_us: list[float] = []
+        self._state_code = int(self.state)
+        self._beta_step = cfg.beta_slew_per_s * self.dt
+        self._batch_size = cfg.telemetry_batch
 
     # --- commands ---------------------------------------------------------------------------
 
@@ -170,6 +178,7 @@ class DeviceCore:
         if new is not self.state:
             old = self.state
             self.state = new
+            self._state_code = int(new)
             level = "error" if new is DeviceState.FAULT else "info"
             self.event(level, "state", f"{old.name.lower()} → {new.name.lower()}: {why}", now)
 
@@ -234,16 +243,13 @@ class DeviceCore:
             self.link_lost_at = None
             self.event("info", "link_restored", "link watchdog satisfied again", now)
         # Slew the applied β toward its target (DeviceConfig.beta_slew_per_s).
-        dmax = self.cfg.beta_slew_per_s * self.dt
+        dmax = self._beta_step
         b = self.beta_applied
         if b != target:
             b = target if abs(target - b) <= dmax else b + math.copysign(dmax, target - b)
-            dflags |= DeviceFlag.BETA_RAMP
+            dflags |= _BETA_RAMP
         self.beta_applied = b
-        if self.state is DeviceState.ASSISTING and b > 0.0:
-            law_mode = int(LawMode.ASSIST)
-        else:
-            law_mode = int(LawMode.TRANSPARENT)
+        law_mode = _ASSIST if self.state is DeviceState.ASSISTING and b > 0.0 else _TRANSPARENT
         self.law, out = step(self.params, self.law, m, b, self.dt, law_mode)
         self.backend.write(out.tau_left, out.tau_right)
         if out.fault and self.state is not DeviceState.FAULT:
@@ -260,12 +266,12 @@ class DeviceCore:
         b = self._batch
         if not b.rows:
             b.tick0 = self.tick
-        b.rows.append((now - self.t0, m, out, self.cmd_seq, out.flags | dflags, int(self.state)))
+        b.rows.append((now - self.t0, m, out, self.cmd_seq, out.flags | dflags, self._state_code))
         if b.truth is not None:
             g = self.backend.truth()
             if g is not None:
                 b.truth.append(g)
-        if len(b.rows) >= self.cfg.telemetry_batch:
+        if len(b.rows) >= self._batch_size:
             self.flush(now)
 
     def flush(self, now: float) -> None:
@@ -383,10 +389,29 @@ def run_loop(
     The loop ends after ``duration_s`` of ticks, or when ``should_stop`` is set (signals).
     """
     n = None if duration_s is None else round(duration_s * core.cfg.controller.loop_hz)
+    stop = should_stop.is_set
+    # No full garbage collections in the loop: a gen-2 pass over every object of the process
+    # stalled it for ~80 ms. Startup objects are frozen out of the collector's sight, automatic
+    # collection is off, and collections run right after a tick with the status message (a
+    # fraction of a millisecond, inside the tick's slack).
+    gc.collect()
+    gc.freeze()
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        _loop(core, timer, clock, n, stop)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    core.flush(clock.now())
+
+
+def _loop(
+    core: DeviceCore, timer: LoopTimer, clock: Clock, n: int | None, stop: Callable[[], bool]
+) -> None:
     work = core.work_us
     cpu0, wall0 = cpu_seconds(), time.monotonic()
     cpu_pct = 0.0
-    stop = should_stop.is_set
     overruns = 0
     while not stop() and (n is None or core.tick < n):
         late = timer.wait()
@@ -404,8 +429,8 @@ def run_loop(
                 cpu_pct = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
             cpu0, wall0 = cpu1, wall1
             core.link.send("status", core.status(t, timer, cpu_pct))
-    now = clock.now()
-    core.flush(now)
+            # Young generations with every status; everything every ~10 s (cheap once frozen).
+            gc.collect(2 if core.tick % (50 * core._status_every) == 0 else 1)
 
 
 def shutdown(core: DeviceCore, timer: LoopTimer, clock: Clock, ticks: int = 25) -> None:

@@ -8,12 +8,17 @@ produced them are kept in docs/benchmarks.md.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -21,8 +26,10 @@ from scipy import signal
 
 from device.controller import Measurement, Mode, Params, State, step
 from device.sim.runner import simulate
+from device.timing import MonotonicClock, naive_sleep_loop, run_cyclictest
 from ground_station import offline
 from ground_station.output import table, write_json
+from ground_station.tuner import step_time_ms
 from shared.config import ControllerConfig, default_course
 from shared.errors import NegdampError
 
@@ -195,10 +202,149 @@ def bench_treadmill(repeats: int) -> BenchResult:
     )
 
 
+def bench_tuner(repeats: int) -> list[BenchResult]:
+    """Optuna TPE ask+tell per window at 10/100/1000 trials (in-memory study), beside random."""
+    out = []
+    for n in (10, 100, 1000):
+        tpe = statistics.median(step_time_ms(n) for _ in range(max(1, repeats // 3)))
+        rnd = step_time_ms(n, sampler="random")
+        out.append(
+            BenchResult(
+                name=f"tuner ask+tell at {n} trials",
+                value=tpe,
+                unit="ms",
+                baseline="random sampler",
+                baseline_value=rnd,
+                ratio=rnd / tpe,
+                target="≪ 2000 ms (one window)",
+                ok=tpe < 100.0,
+                repeats=max(1, repeats // 3),
+            )
+        )
+    return out
+
+
+SYSTEM_SECONDS = 60.0
+
+
+def bench_system(repeats: int) -> list[BenchResult]:
+    """The two-process demo over Zenoh, then a naive ``time.sleep`` loop and cyclictest for the
+    same time, one after the other in this run: the device's timing next to the machine's floor."""
+    with tempfile.TemporaryDirectory(prefix="negdamp-bench-") as tmp:
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "shared.cli",
+                "demo",
+                "--duration",
+                str(SYSTEM_SECONDS),
+                "--out",
+                tmp,
+                "--json",
+                f"{tmp}/s.json",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=SYSTEM_SECONDS + 180,
+            check=False,
+        )
+        if proc.returncode != 0:
+            raise NegdampError(f"the demo failed: {proc.stderr.strip()[-500:]}")
+        s = json.loads(Path(f"{tmp}/s.json").read_text())
+    naive = naive_sleep_loop(0.002, min(SYSTEM_SECONDS, 20.0), MonotonicClock())
+    cyc = run_cyclictest(min(SYSTEM_SECONDS, 20.0))
+    dev_late = 100.0 * s["late_fraction"]
+    naive_late = 100.0 * naive.late_fraction
+    cyc_late = None if cyc is None else 100.0 * cyc.late_fraction
+    ratio = None if not cyc_late else dev_late / cyc_late
+    return [
+        BenchResult(
+            name="device loop rate (demo)",
+            value=s["mean_rate_hz"],
+            unit="Hz",
+            baseline="naive time.sleep loop",
+            baseline_value=naive.mean_rate_hz,
+            ratio=None,
+            target="500 Hz ± 0.1 %",
+            ok=abs(s["mean_rate_hz"] - 500.0) <= 0.5,
+            repeats=1,
+        ),
+        BenchResult(
+            name="ticks > 1 ms late (demo)",
+            value=dev_late,
+            unit="%",
+            baseline="cyclictest (machine floor)" if cyc else "cyclictest not installed",
+            baseline_value=cyc_late,
+            ratio=ratio,
+            target=f"≤ 0.5 % and ≤ 5× cyclictest; naive loop {naive_late:.2f} %",
+            ok=dev_late <= 0.5 and (ratio is None or ratio <= 5.0),
+            repeats=1,
+        ),
+        BenchResult(
+            name="max lateness (demo)",
+            value=s["max_lateness_ms"],
+            unit="ms",
+            baseline="cyclictest max",
+            baseline_value=None if cyc is None else cyc.max_us / 1e3,
+            ratio=None,
+            target="",
+            ok=None,
+            repeats=1,
+        ),
+        BenchResult(
+            name="per-tick work (demo, median)",
+            value=s["work_us_p50"],
+            unit="µs",
+            baseline="p99",
+            baseline_value=s["work_us_p99"],
+            ratio=None,
+            target="≤ 20 µs median",
+            ok=s["work_us_p50"] <= 20.0,
+            repeats=1,
+        ),
+        BenchResult(
+            name="device CPU (demo)",
+            value=s["device_cpu_pct"],
+            unit="% of a core",
+            baseline="",
+            baseline_value=None,
+            ratio=None,
+            target="",
+            ok=None,
+            repeats=1,
+        ),
+        BenchResult(
+            name="telemetry latency p50 / p99",
+            value=s["latency_ms_p50"],
+            unit="ms",
+            baseline="p99",
+            baseline_value=s["latency_ms_p99"],
+            ratio=None,
+            target="(device → ground, same host clock)",
+            ok=None,
+            repeats=1,
+        ),
+        BenchResult(
+            name="β round trip p50 / p99",
+            value=s["round_trip_ms_p50"],
+            unit="ms",
+            baseline="p99",
+            baseline_value=s["round_trip_ms_p99"],
+            ratio=None,
+            target="p99 ≤ 50 ms (window end → applied)",
+            ok=s["round_trip_ms_p99"] is not None and s["round_trip_ms_p99"] <= 50.0,
+            repeats=1,
+        ),
+    ]
+
+
 BENCHMARKS: dict[str, Callable[[int], BenchResult | list[BenchResult]]] = {
     "controller": bench_controller,
     "course": bench_course,
     "treadmill": bench_treadmill,
+    "tuner": bench_tuner,
+    "system": bench_system,
 }
 
 

@@ -165,6 +165,7 @@ def build_summary(out: Path, endpoint: str, wall_s: float) -> dict[str, Any]:
         "max_lateness_ms": timing["max_lateness_s"] * 1e3,
         "work_us_p50": dev["work_us_p50"],
         "work_us_p99": dev["work_us_p99"],
+        "device_cpu_pct": dev.get("cpu_pct"),
         "samples_sent": dev["telemetry_samples"],
         "samples_received": g.get("samples_received", 0),
         "telemetry_dropped_batches": dev["telemetry_dropped"],
@@ -216,7 +217,7 @@ samples sent {s["samples_sent"]}   received {s["samples_received"]}   gaps \
 telemetry latency p50 {f(s["latency_ms_p50"])} ms, p99 {f(s["latency_ms_p99"])} ms
 windows scored {s["windows_scored"]}   failed {s["windows_failed"]} {s["failed_reasons"] or ""}
 β commands accepted {s["commands_accepted"]}   rejected: {rej}
-β round trip (publish → applied, seen in telemetry) p50 {f(s["round_trip_ms_p50"])} ms, \
+β round trip (window end → applied, seen in telemetry) p50 {f(s["round_trip_ms_p50"])} ms, \
 p99 {f(s["round_trip_ms_p99"])} ms   best β so far {f(s["best_beta"])}""")
     if s["terrains"]:
         print()

@@ -57,6 +57,9 @@ class Window:
     cmd_seq: int
     published_at: float
     resent_at: float
+    origin: float
+    """When the previous window ended (or, for the first trial, when β was published): the round
+    trip window end → tell/ask → publish → device applies → telemetry shows it starts here."""
     phase: str = "wait"  # wait → settle → collect
     applied_t: float = 0.0
     q_left: list[float] = field(default_factory=list)
@@ -161,11 +164,18 @@ class Station:
             self._next_trial(tr)
         return tr
 
-    def _next_trial(self, tr: DeviceTrack) -> None:
+    def _next_trial(self, tr: DeviceTrack, origin: float | None = None) -> None:
         prop = tr.tuner.ask()
         self.cmd_seq += 1
         now = self.clock()
-        tr.window = Window(prop.trial_number, prop.beta, self.cmd_seq, now, now)
+        tr.window = Window(
+            prop.trial_number,
+            prop.beta,
+            self.cmd_seq,
+            now,
+            now,
+            origin if origin is not None else now,
+        )
         self._publish_beta(tr)
 
     def _publish_beta(self, tr: DeviceTrack) -> None:
@@ -187,6 +197,7 @@ class Station:
     ) -> None:
         w = tr.window
         assert w is not None
+        ended = self.clock()
         if objective is not None:
             tr.tuner.tell(w.trial, objective)
             tr.windows_scored += 1
@@ -200,7 +211,7 @@ class Station:
         t_start = w.t[0] if w.t else w.applied_t
         t_end = w.t[-1] if w.t else w.applied_t
         terrain = int(np.bincount(w.terrain).argmax()) if w.terrain else None
-        self._next_trial(tr)
+        self._next_trial(tr, origin=ended)
         tr.window_count += 1
         rec = protocol.TunerWindow(
             seq=tr.window_count,
@@ -285,7 +296,7 @@ class Station:
             if w.phase == "wait":
                 if applied:
                     w.phase, w.applied_t = "settle", t
-                    tr.round_trips_s.append(now - w.published_at)
+                    tr.round_trips_s.append(now - w.origin)
                 continue
             if b.fault[i] or b.state[i] != DeviceState.ASSISTING:
                 self._finish(tr, objective=None, rom=None, jerk=None, reason="device not assisting")

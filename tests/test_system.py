@@ -46,8 +46,9 @@ def test_demo_tunes_over_zenoh_for_30_s(tmp_path: Path) -> None:
     assert s["samples_received"] == s["samples_sent"]
     assert s["telemetry_gaps"] == 0
     assert s["telemetry_dropped_batches"] == 0
-    # Each new β is applied within 100 ms of its publication: publication → the device's own
-    # telemetry showing it applied under that command's sequence number (an upper bound).
+    # Each new β is applied within 100 ms of its publication. Measured from even earlier — the end
+    # of the previous window, before tell/ask — to the device's own telemetry showing it applied
+    # under that command's sequence number: an upper bound.
     assert s["round_trip_ms_max"] is not None
     assert s["round_trip_ms_max"] <= 100.0, s
     assert s["commands_accepted"] >= s["windows_scored"]
