@@ -180,6 +180,10 @@ def build_summary(out: Path, endpoint: str, wall_s: float) -> dict[str, Any]:
         "round_trip_ms_p50": g.get("round_trip_ms_p50"),
         "round_trip_ms_p99": g.get("round_trip_ms_p99"),
         "round_trip_ms_max": g.get("round_trip_ms_max"),
+        "apply_ms_p50": g.get("apply_ms_p50"),
+        "apply_ms_p99": g.get("apply_ms_p99"),
+        "apply_ms_max": g.get("apply_ms_max"),
+        "first_apply_ms": g.get("first_apply_ms"),
         "best_beta": (g.get("best") or {}).get("beta"),
         "terrains": [],
     }
@@ -218,7 +222,9 @@ telemetry latency p50 {f(s["latency_ms_p50"])} ms, p99 {f(s["latency_ms_p99"])} 
 windows scored {s["windows_scored"]}   failed {s["windows_failed"]} {s["failed_reasons"] or ""}
 β commands accepted {s["commands_accepted"]}   rejected: {rej}
 β round trip (window end → applied, seen in telemetry) p50 {f(s["round_trip_ms_p50"])} ms, \
-p99 {f(s["round_trip_ms_p99"])} ms   best β so far {f(s["best_beta"])}""")
+p99 {f(s["round_trip_ms_p99"])} ms
+β applied on the device (window end → its tick) p50 {f(s["apply_ms_p50"])} ms, \
+p99 {f(s["apply_ms_p99"])} ms   best β so far {f(s["best_beta"])}""")
     if s["terrains"]:
         print()
         print(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import signal
@@ -67,6 +68,10 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
+    # Start-up objects (numpy, optuna, zenoh) out of the cyclic collector's sight: its full passes
+    # over them were the long tail of the β round trip.
+    gc.collect()
+    gc.freeze()
     t0 = time.monotonic()
     every = 1.0 if sys.stderr.isatty() else 5.0
     next_print = t0 + every
@@ -76,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
             if args.duration is not None and now - t0 >= args.duration:
                 break
             if station.poll() == 0:
-                time.sleep(0.002)
+                time.sleep(0.0005)
             if not args.quiet and now >= next_print:
                 next_print = now + every
                 for tr in station.tracks.values():

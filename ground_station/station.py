@@ -60,6 +60,10 @@ class Window:
     origin: float
     """When the previous window ended (or, for the first trial, when β was published): the round
     trip window end → tell/ask → publish → device applies → telemetry shows it starts here."""
+    follows_window: bool = False
+    """False for a device's first trial: its command goes out on a publisher declared that
+    instant, and Zenoh's route takes 50–75 ms to settle; round-trip statistics cover the tuning
+    loop proper (window after window)."""
     phase: str = "wait"  # wait → settle → collect
     applied_t: float = 0.0
     q_left: list[float] = field(default_factory=list)
@@ -79,6 +83,13 @@ class DeviceTrack:
     missing_batches: int = 0
     latencies_s: list[float] = field(default_factory=list)
     round_trips_s: list[float] = field(default_factory=list)
+    """Window end → the telemetry showing the new β applied arrives here."""
+    apply_delays_s: list[float] = field(default_factory=list)
+    first_apply_s: float | None = None
+    """The first trial's publication → applied (excluded from the statistics above)."""
+    tuner_ms: list[float] = field(default_factory=list)
+    """Tell + ask + publish per window."""
+    """Window end → the device tick that applied it (device clock; same host only)."""
     window: Window | None = None
     windows_scored: int = 0
     windows_failed: int = 0
@@ -175,6 +186,7 @@ class Station:
             now,
             now,
             origin if origin is not None else now,
+            follows_window=origin is not None,
         )
         self._publish_beta(tr)
 
@@ -198,6 +210,7 @@ class Station:
         w = tr.window
         assert w is not None
         ended = self.clock()
+        t_tune = time.perf_counter()
         if objective is not None:
             tr.tuner.tell(w.trial, objective)
             tr.windows_scored += 1
@@ -212,6 +225,7 @@ class Station:
         t_end = w.t[-1] if w.t else w.applied_t
         terrain = int(np.bincount(w.terrain).argmax()) if w.terrain else None
         self._next_trial(tr, origin=ended)
+        tr.tuner_ms.append((time.perf_counter() - t_tune) * 1e3)
         tr.window_count += 1
         rec = protocol.TunerWindow(
             seq=tr.window_count,
@@ -296,7 +310,14 @@ class Station:
             if w.phase == "wait":
                 if applied:
                     w.phase, w.applied_t = "settle", t
-                    tr.round_trips_s.append(now - w.origin)
+                    # The sample's own time on the device's monotonic clock (the batch was made
+                    # at its last sample): comparable with ours on one host only.
+                    applied_at = b.t_mono_s - (b.t_s[-1] - t)
+                    if w.follows_window:
+                        tr.round_trips_s.append(now - w.origin)
+                        tr.apply_delays_s.append(applied_at - w.origin)
+                    else:
+                        tr.first_apply_s = applied_at - w.origin
                 continue
             if b.fault[i] or b.state[i] != DeviceState.ASSISTING:
                 self._finish(tr, objective=None, rom=None, jerk=None, reason="device not assisting")
@@ -414,6 +435,7 @@ class Station:
         for dev, tr in self.tracks.items():
             lat = np.asarray(tr.latencies_s) * 1e3
             rtt = np.asarray(tr.round_trips_s) * 1e3
+            apply = np.asarray(tr.apply_delays_s) * 1e3
             out["devices"][dev] = {
                 "samples_received": tr.samples,
                 "batches_received": tr.batches,
@@ -429,6 +451,12 @@ class Station:
                 "round_trip_ms_p50": float(np.percentile(rtt, 50)) if rtt.size else None,
                 "round_trip_ms_p99": float(np.percentile(rtt, 99)) if rtt.size else None,
                 "round_trip_ms_max": float(rtt.max()) if rtt.size else None,
+                "apply_ms_p50": float(np.percentile(apply, 50)) if apply.size else None,
+                "apply_ms_p99": float(np.percentile(apply, 99)) if apply.size else None,
+                "apply_ms_max": float(apply.max()) if apply.size else None,
+                "first_apply_ms": None if tr.first_apply_s is None else tr.first_apply_s * 1e3,
+                "tuner_ms": [round(x, 2) for x in tr.tuner_ms],
+                "apply_ms": [round(x * 1e3, 2) for x in tr.apply_delays_s],
                 "best": msgspec.to_builtins(tr.tuner.best()) if tr.tuner.best() else None,
                 "last_status": msgspec.to_builtins(tr.last_status) if tr.last_status else None,
             }

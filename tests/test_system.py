@@ -51,6 +51,10 @@ def test_demo_tunes_over_zenoh_for_30_s(tmp_path: Path) -> None:
     # under that command's sequence number: an upper bound.
     assert s["round_trip_ms_max"] is not None
     assert s["round_trip_ms_max"] <= 100.0, s
+    assert s["apply_ms_max"] <= 100.0, s
+    # The very first command (published as the device appears, while routes settle) too.
+    assert s["first_apply_ms"] is not None
+    assert s["first_apply_ms"] <= 100.0, s
     assert s["commands_accepted"] >= s["windows_scored"]
     assert s["commands_rejected"] == {}
     assert abs(s["mean_rate_hz"] - 500.0) < 2.5
@@ -62,7 +66,8 @@ def test_demo_tunes_over_zenoh_for_30_s(tmp_path: Path) -> None:
     for w in scored:
         assert 1.0 <= w["beta"] <= 2.5
         assert math.isfinite(w["objective"])
-        assert w["t_end_s"] - w["t_start_s"] == pytest.approx(2.0, abs=0.01)
+        # 1000 samples, 2 ms apart on the device's clock (a late tick stretches its window).
+        assert 1.997 <= w["t_end_s"] - w["t_start_s"] <= 2.1
 
 
 def _device(procs: list[Proc], tmp: Path, listen: int, duration: float, *extra: str) -> Proc:
