@@ -179,6 +179,12 @@ def test_bad_beta_commands_are_rejected_counted_and_never_applied(tmp_path: Path
         obs = Observer(endpoint(port))
         try:
             wait_for("device status", obs.last_status, 20.0)
+            # The configuration queryable answers with the device's own settings.
+            replies = list(obs.session.get(keys.config("exo1"), timeout=5.0))
+            cfg = json.loads(replies[0].ok.payload.to_bytes())
+            assert cfg["device"]["device_id"] == "exo1"
+            assert cfg["device"]["controller"]["beta_max"] == 2.5
+            assert cfg["backend"]["kind"] == "sim"
             pub = obs.publisher(keys.cmd_beta("exo1"))
             good = protocol.BETA_COMMAND.encode(
                 protocol.BetaCommand(seq=10, t_mono_s=1.0, epoch=1, beta=2.0)
