@@ -16,6 +16,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.signal import savgol_filter
 
+from ground_station.metrics import as_finite_1d
+
 FloatArray = npt.NDArray[np.float64]
 
 #: Savitzky-Golay polynomial order for the third derivative. For an odd derivative on a symmetric
@@ -26,14 +28,7 @@ DEFAULT_JERK_WINDOW_S = 0.15
 
 
 def _angle(name: str, q: npt.ArrayLike, *, min_len: int = 2) -> FloatArray:
-    arr = np.asarray(q, dtype=np.float64)
-    if arr.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {arr.shape}")
-    if arr.size < min_len:
-        raise ValueError(f"{name} needs at least {min_len} samples, got {arr.size}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return arr
+    return as_finite_1d(name, q, min_len=min_len)
 
 
 def rom(q: npt.ArrayLike) -> float:

@@ -38,7 +38,7 @@ DEFAULT_MAX_CYCLE_S = 3.0
 # --- input validation -----------------------------------------------------------------------------
 
 
-def _as_1d(name: str, x: npt.ArrayLike, *, min_len: int = 1) -> FloatArray:
+def as_finite_1d(name: str, x: npt.ArrayLike, *, min_len: int = 1) -> FloatArray:
     """``x`` as a finite 1-D float array of at least ``min_len`` samples, else ValueError."""
     arr = np.asarray(x, dtype=np.float64)
     if arr.ndim != 1:
@@ -54,8 +54,8 @@ def _time_and_signal(
     t: npt.ArrayLike, x: npt.ArrayLike, x_name: str
 ) -> tuple[FloatArray, FloatArray]:
     """A strictly increasing time vector and a signal of the same length."""
-    t_arr = _as_1d("t", t, min_len=2)
-    x_arr = _as_1d(x_name, x, min_len=2)
+    t_arr = as_finite_1d("t", t, min_len=2)
+    x_arr = as_finite_1d(x_name, x, min_len=2)
     if t_arr.shape != x_arr.shape:
         raise ValueError(
             f"t and {x_name} must have the same shape, got {t_arr.shape} and {x_arr.shape}"
@@ -170,7 +170,7 @@ def cycle_bounds(
     Consecutive strikes form a cycle when their interval lies in ``[min_cycle_s, max_cycle_s]``.
     Raises ValueError when no valid cycle remains: every cycle metric needs at least one.
     """
-    s = _as_1d("strikes", strikes, min_len=2)
+    s = as_finite_1d("strikes", strikes, min_len=2)
     if np.any(np.diff(s) <= 0.0):
         raise ValueError("strikes must be strictly increasing")
     _check_cycle_limits(min_cycle_s, max_cycle_s)
@@ -254,7 +254,7 @@ def negative_power_percent(power: npt.ArrayLike) -> float:
     piecewise-linear signal is cut exactly at each zero crossing. 0 when the power is never
     negative; raises ValueError on fewer than 2 samples or an all-zero input.
     """
-    p = _as_1d("power", power, min_len=2)
+    p = as_finite_1d("power", power, min_len=2)
     pos, neg, _ = _sign_split(p, np.ones(p.size - 1))
     total = pos + neg
     if total == 0.0:
@@ -267,7 +267,7 @@ def peak_torque_per_kg(mean_torque_profile: npt.ArrayLike, mass_kg: float) -> fl
 
     Uses max |Γ| so a flexion or an extension peak counts, N·m/kg.
     """
-    tau = _as_1d("mean_torque_profile", mean_torque_profile)
+    tau = as_finite_1d("mean_torque_profile", mean_torque_profile)
     return float(np.max(np.abs(tau))) / _positive_scalar("mass_kg", mass_kg)
 
 
@@ -368,8 +368,10 @@ def metabolic_cost(
     resting rate already in W. Means are plain sample means, i.e. samples are taken as evenly
     spaced (the analyzer's fixed-interval export); ``t_s`` only selects the windows.
     """
-    t = _as_1d("t_s", t_s)
-    rate_w = kcal_per_min_to_watts(weir_kcal_per_min(_as_1d("vo2", vo2), _as_1d("vco2", vco2)))
+    t = as_finite_1d("t_s", t_s)
+    rate_w = kcal_per_min_to_watts(
+        weir_kcal_per_min(as_finite_1d("vo2", vo2), as_finite_1d("vco2", vco2))
+    )
     if rate_w.shape != t.shape:
         raise ValueError(
             f"t_s and vo2/vco2 must have the same shape, got {t.shape} and {rate_w.shape}"

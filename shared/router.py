@@ -11,13 +11,12 @@ import argparse
 import signal
 import sys
 import threading
-from typing import Any
 
 import msgspec
 
-from shared.config import ZenohConfig, ZenohMode, _Config, convert, load_toml
+from shared.config import ZenohConfig, ZenohMode, _Config, load_toml
 from shared.errors import NegdampError
-from shared.transport import add_zenoh_arguments, open_session
+from shared.transport import add_zenoh_arguments, open_session, zenoh_from_args
 
 
 class RouterConfig(_Config, frozen=True):
@@ -34,17 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_toml(args.config, RouterConfig) if args.config else RouterConfig()
-    data: dict[str, Any] = msgspec.to_builtins(cfg.zenoh)
-    data["mode"] = "router"
-    if args.listen:
-        data["listen"] = args.listen
-    if args.connect:
-        data["connect"] = args.connect
-    if args.zenoh_config:
-        data["config_file"] = args.zenoh_config
     if args.zenoh_mode and args.zenoh_mode != "router":
         raise NegdampError("negdamp router always runs in router mode")
-    zcfg = convert(data, ZenohConfig, source="command line")
+    zcfg = zenoh_from_args(msgspec.structs.replace(cfg.zenoh, mode=ZenohMode.ROUTER), args)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
