@@ -14,7 +14,9 @@ from pathlib import Path
 
 import msgspec
 
+from ground_station.cli_record import session_metadata
 from ground_station.output import write_json
+from ground_station.recorder import Recorder
 from ground_station.station import Station
 from shared.config import StationConfig, convert, load_toml
 from shared.errors import NegdampError
@@ -32,6 +34,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--summary", metavar="PATH", help="write the summary JSON here at exit")
     parser.add_argument("--json", metavar="PATH", help="same as --summary")
     parser.add_argument("--quiet", action="store_true", help="no console status line")
+    parser.add_argument(
+        "--record",
+        metavar="FILE.mcap",
+        help="record negdamp/** here (default OUT/recording.mcap with --out)",
+    )
+    parser.add_argument("--no-record", action="store_true", help="do not record")
     add_zenoh_arguments(parser)
 
 
@@ -60,6 +68,12 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise NegdampError(f"cannot create study folder {study_dir}: {exc.strerror}") from None
     session = open_session(cfg.zenoh)
+    record = None if args.no_record else (args.record or (out / "recording.mcap" if out else None))
+    recorder = (
+        Recorder(session, Path(record), session_metadata(f"negdamp ground {cfg.station_id}"))
+        if record
+        else None
+    )
     station = Station(cfg, session, study_dir=study_dir, out_dir=out)
     where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or "default endpoints"
     print(
@@ -91,6 +105,13 @@ def run(args: argparse.Namespace) -> int:
         summary = station.summary()
         station.save_telemetry()
         station.close()
+        if recorder is not None:
+            recorder.close()
+            summary["recording"] = {
+                "path": str(recorder.sink.path),
+                "messages": recorder.sink.messages,
+                "error": recorder.error,
+            }
         session.close()
     path = args.summary or args.json
     if path:

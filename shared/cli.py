@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "device": ("device.cli", "the device: 500 Hz loop, simulated or hardware backend, over Zenoh"),
     "ground": ("ground_station.cli_ground", "the ground station: windows, tuner, β commands"),
     "router": ("shared.router", "a Zenoh router for multi-host setups"),
+    "record": ("ground_station.cli_record", "record negdamp/** to a crash-safe MCAP file"),
+    "recover": ("ground_station.cli_recover", "turn a truncated recording into a valid one"),
     "sim": ("ground_station.cli_sim", "offline simulation: treadmill protocol, course, β sweep"),
     "config": ("ground_station.cli_config", "show the default configuration or check a file"),
     "demo": ("ground_station.cli_demo", "the main job: run the multi-terrain demo"),

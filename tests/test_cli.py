@@ -116,3 +116,12 @@ def test_sim_course_writes_figures_and_json(tmp_path: Path) -> None:
         png = (tmp_path / "o" / name).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n"
         assert len(png) > 10_000
+
+
+def test_recover_rejects_what_is_not_a_recording(tmp_path: Path) -> None:
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("this is not an MCAP file at all")
+    proc = negdamp("recover", str(bad), "-o", str(tmp_path / "out.mcap"))
+    _assert_clean_error(proc, "not an MCAP file", str(bad))
+    proc = negdamp("recover", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "o.mcap"))
+    _assert_clean_error(proc, "missing.mcap")

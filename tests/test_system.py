@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from shared import keys, protocol
 from shared.protocol import DeviceFlag
@@ -60,14 +61,36 @@ def test_demo_tunes_over_zenoh_for_30_s(tmp_path: Path) -> None:
     assert abs(s["mean_rate_hz"] - 500.0) < 2.5
     # The printed summary is the JSON's.
     assert f"windows scored {s['windows_scored']}" in proc.stdout
+    # The recording: valid (CRCs checked), a JSON Schema on every channel, and every telemetry
+    # sample the device published exactly once.
+    ticks: list[int] = []
+    with (tmp_path / "d" / "ground" / "recording.mcap").open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None
+        for ch in summary.channels.values():
+            assert summary.schemas[ch.schema_id].encoding == "jsonschema", ch.topic
+            assert ch.message_encoding == "json"
+        topics = {ch.topic for ch in summary.channels.values()}
+        assert {
+            "negdamp/exo1/telemetry",
+            "negdamp/exo1/status",
+            "negdamp/exo1/cmd/beta",
+            "negdamp/exo1/tuner/window",
+            "negdamp/exo1/events",
+        } <= topics
+        for _, _, msg in reader.iter_messages(topics=["negdamp/exo1/telemetry"]):
+            b = protocol.TELEMETRY.decode(msg.data)
+            ticks.extend(range(b.tick0, b.tick0 + len(b)))
+    assert ticks == list(range(s["samples_sent"]))
     tuned = windows(tmp_path / "d" / "ground" / "windows.jsonl")
     scored = [w for w in tuned if w["state"] == "scored"]
     assert len(scored) == s["windows_scored"]
     for w in scored:
         assert 1.0 <= w["beta"] <= 2.5
         assert math.isfinite(w["objective"])
-        # 1000 samples, 2 ms apart on the device's clock (a late tick stretches its window).
-        assert 1.997 <= w["t_end_s"] - w["t_start_s"] <= 2.1
+        # 1000 samples, 2 ms apart on the device clock (±lateness of the first and last tick).
+        assert 1.98 <= w["t_end_s"] - w["t_start_s"] <= 2.1
 
 
 def _device(procs: list[Proc], tmp: Path, listen: int, duration: float, *extra: str) -> Proc:
@@ -284,3 +307,37 @@ def test_device_and_station_as_clients_of_a_router(tmp_path: Path) -> None:
         assert len(scored) >= 3
         summary = json.loads((tmp_path / "device.json").read_text())
         assert summary["commands_accepted"] >= 4
+
+
+def test_recorder_killed_recover_keeps_all_but_the_last_second(tmp_path: Path) -> None:
+    port = free_port()
+    rec = tmp_path / "rec.mcap"
+    with processes() as procs:
+        _device(procs, tmp_path, port, 30.0)
+        obs = Observer(endpoint(port))
+        try:
+            recorder = Proc(
+                ["record", "--connect", endpoint(port), "-o", str(rec)], tmp_path / "record.log"
+            )
+            procs.append(recorder)
+            wait_for("telemetry", lambda: (obs.pump(), len(obs.batches) > 300)[1], 20.0)
+            recorder.kill9()
+            obs.pump()
+            last_tick = obs.batches[-1][1].tick0 + 9  # what the device had published by then
+        finally:
+            obs.close()
+    proc = negdamp("recover", str(rec), "-o", str(tmp_path / "fixed.mcap"))
+    assert proc.returncode == 0, proc.stderr
+    ticks: list[int] = []
+    total = 0
+    with (tmp_path / "fixed.mcap").open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        for _, channel, msg in reader.iter_messages():
+            total += 1
+            if channel.topic == "negdamp/exo1/telemetry":
+                b = protocol.TELEMETRY.decode(msg.data)
+                ticks.extend(range(b.tick0, b.tick0 + len(b)))
+    assert f"kept {total} messages" in proc.stdout
+    assert ticks, "nothing recovered"
+    assert ticks == list(range(ticks[0], ticks[-1] + 1))  # contiguous, in order, no duplicate
+    assert last_tick - ticks[-1] <= 500  # at most 1 s at 500 Hz lost to the SIGKILL

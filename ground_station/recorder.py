@@ -1,0 +1,182 @@
+"""Crash-safe MCAP recording of everything under ``negdamp/**`` (DESIGN §6).
+
+One channel per key (the key is the topic), JSON messages with their JSON Schema embedded, so
+Foxglove and the ``mcap`` CLI read them. log time = when we received it, publish time = the
+sender's monotonic time (``t_mono_s``). Session metadata (devices, subject, configuration,
+software version) is MCAP metadata.
+
+Crash safety: 16 KiB chunks (at 500 Hz telemetry a chunk closes about every 0.1 s) and the file
+flushed to the kernel every ``flush_interval_s``, so a SIGKILL loses well under a second; the
+default 1 MiB chunks lose everything (STACK.md). ``negdamp recover`` turns what a crash left into
+an indexed file.
+
+The recorder runs off the telemetry path: its own Zenoh subscriber feeds a ring channel that its own
+thread drains, so a slow disk can only make it drop (counted), never slow the tuning.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+import zenoh
+from mcap.writer import CompressionType, Writer
+
+from shared import keys, protocol
+from shared.errors import NegdampError
+
+log = logging.getLogger("negdamp.recorder")
+
+CHUNK_BYTES = 16 * 1024
+FLUSH_INTERVAL_S = 0.5
+VERSION = "0.1.0"
+
+# Which codec (and so which schema) each key's last segments speak.
+_KINDS: dict[str, protocol.Codec[Any]] = {
+    "telemetry": protocol.TELEMETRY,
+    "status": protocol.STATUS,
+    "events": protocol.EVENT,
+    "cmd/beta": protocol.BETA_COMMAND,
+    "cmd/mode": protocol.MODE_COMMAND,
+    "tuner/window": protocol.TUNER_WINDOW,
+}
+
+
+def kind_of(key: str) -> str | None:
+    """``telemetry``, ``cmd/beta``, … for a ``negdamp/<device>/…`` key; None for others."""
+    dev = keys.device_of(key)
+    if dev is None:
+        return None
+    rest = key.split("/", 2)[2]
+    return rest if rest in _KINDS else None
+
+
+class McapSink:
+    """The MCAP file itself: schemas and channels registered on first use."""
+
+    def __init__(self, path: Path, metadata: dict[str, str]) -> None:
+        self.path = path
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._f: IO[bytes] = path.open("wb")
+        except OSError as exc:
+            raise NegdampError(f"cannot record to {path}: {exc.strerror}") from None
+        self._w = Writer(self._f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library=f"negdamp {VERSION}")
+        self._w.add_metadata("session", metadata)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.messages = 0
+        self._last_flush = time.monotonic()
+
+    def _channel(self, key: str, kind: str) -> int:
+        ch = self._channels.get(key)
+        if ch is None:
+            sid = self._schemas.get(kind)
+            if sid is None:
+                codec = _KINDS[kind]
+                sid = self._w.register_schema(
+                    name=f"negdamp.{codec.kind.__name__}",
+                    encoding="jsonschema",
+                    data=json.dumps(codec.json_schema()).encode(),
+                )
+                self._schemas[kind] = sid
+            ch = self._w.register_channel(topic=key, message_encoding="json", schema_id=sid)
+            self._channels[key] = ch
+        return ch
+
+    def write(self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int) -> bool:
+        kind = kind_of(key)
+        if kind is None:
+            return False
+        self._w.add_message(
+            channel_id=self._channel(key, kind),
+            log_time=log_time_ns,
+            data=payload,
+            publish_time=publish_time_ns,
+            sequence=self.messages,
+        )
+        self.messages += 1
+        now = time.monotonic()
+        if now - self._last_flush >= FLUSH_INTERVAL_S:
+            self._f.flush()
+            self._last_flush = now
+        return True
+
+    def close(self) -> None:
+        self._w.finish()
+        self._f.close()
+
+
+def _publish_time_ns(payload: bytes) -> int:
+    """The sender's ``t_mono_s`` in ns, found without decoding the whole message."""
+    i = payload.rfind(b'"t_mono_s":')
+    if i < 0:
+        return 0
+    j = i + 11
+    k = j
+    while k < len(payload) and payload[k : k + 1] in b"0123456789.eE+-":
+        k += 1
+    try:
+        return int(float(payload[j:k]) * 1e9)
+    except ValueError:
+        return 0
+
+
+class Recorder:
+    """Subscribes to ``negdamp/**`` and records it from its own thread."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        path: Path,
+        metadata: dict[str, str],
+        *,
+        clock_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        self.sink = McapSink(path, metadata)
+        self.clock_ns = clock_ns
+        self._sub = session.declare_subscriber(keys.ALL, zenoh.handlers.RingChannel(100_000))
+        self._stop = threading.Event()
+        self.error: str | None = None
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="negdamp-recorder", daemon=True)
+        self._thread.start()
+
+    def _write(self, sample: zenoh.Sample) -> None:
+        if self.error is not None:
+            self.dropped += 1
+            return
+        payload = sample.payload.to_bytes()
+        try:
+            self.sink.write(
+                str(sample.key_expr), payload, self.clock_ns(), _publish_time_ns(payload)
+            )
+        except OSError as exc:  # disk full, device gone: stop recording, keep tuning
+            self.error = f"recording to {self.sink.path} stopped: {exc.strerror or exc}"
+            log.error("%s", self.error)
+
+    def _run(self) -> None:
+        sub = self._sub
+        while not self._stop.is_set():
+            sample = sub.try_recv()
+            if sample is None:
+                time.sleep(0.002)
+            else:
+                self._write(sample)
+        while (sample := sub.try_recv()) is not None:
+            self._write(sample)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(10.0)
+        self._sub.undeclare()
+        try:
+            self.sink.close()
+        except OSError as exc:
+            self.error = self.error or f"closing {self.sink.path}: {exc.strerror or exc}"
