@@ -16,7 +16,9 @@ def _identity(fn: F) -> F:
 try:
     from numba import njit as _njit
 
-    jit: Callable[[F], F] = _njit(cache=True, nogil=True)  # type: ignore[assignment]
+    # The GIL is kept: the kernel takes about a microsecond, and releasing it would let another
+    # thread take the interpreter and make the control loop wait to get it back.
+    jit: Callable[[F], F] = _njit(cache=True, nogil=False)  # type: ignore[assignment]
     JIT = True
 except ImportError:
     jit = _identity
