@@ -27,6 +27,8 @@ import numpy as np
 
 from ground_station import offline
 from ground_station.output import run_dir, table, write_json
+from ground_station.recording import load
+from ground_station.report import analyze_device, write_html
 from shared.config import CourseConfig, SubjectConfig, default_course, load_toml
 from shared.errors import NegdampError
 
@@ -142,6 +144,14 @@ def run(args: argparse.Namespace) -> int:
         raise NegdampError(f"the device exited with code {device.returncode}: see {out}/device.log")
     summary = build_summary(out, endpoint, wall)
     print_summary(summary)
+    rec = out / "ground" / "recording.mcap"
+    if rec.exists():
+        recs = {d: r for d, r in load(rec).items() if r.arrays}
+        (out / "analysis").mkdir(exist_ok=True)
+        reports = [analyze_device(r, 65.8, out / "analysis") for r in recs.values()]
+        write_html(reports, rec, out / "analysis" / "report.html")
+        summary["report"] = str(out / "analysis" / "report.html")
+        print(f"\nrecording {rec}; report {summary['report']}")
     write_json(out / "summary.json", summary)
     write_json(args.json, summary)
     return 0

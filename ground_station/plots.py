@@ -91,58 +91,110 @@ def treadmill_figures(res: TreadmillResult, out: Path) -> list[Path]:
     return paths
 
 
-def _terrain_spans(log: RunLog) -> list[tuple[float, float, Terrain]]:
-    terr = log.truth.terrain
-    t = log.t_s
-    change = np.flatnonzero(np.diff(terr)) + 1
+def _terrain_spans(t: np.ndarray, terrain: np.ndarray) -> list[tuple[float, float, Terrain]]:
+    change = np.flatnonzero(np.diff(terrain)) + 1
     starts = np.concatenate(([0], change))
-    stops = np.concatenate((change, [terr.size]))
+    stops = np.concatenate((change, [terrain.size]))
     return [
-        (float(t[a]), float(t[b - 1]), TERRAIN_CODES[int(terr[a])])
+        (float(t[a]), float(t[b - 1]), TERRAIN_CODES[int(terrain[a])])
         for a, b in zip(starts, stops, strict=True)
     ]
+
+
+def timeline_figure(
+    t: np.ndarray,
+    q: np.ndarray,
+    tau: np.ndarray,
+    beta: np.ndarray,
+    terrain: np.ndarray | None,
+    title: str,
+    path: Path,
+    windows: list[tuple[float, float, float | None]] | None = None,
+) -> Path:
+    """Hip angle, torque and β over time with terrain tags (paper Fig. 7); with ``windows``
+    (time, β, objective) the tuner's scored windows are marked on the β axis."""
+    n_axes = 4 if windows else 3
+    fig, axes = plt.subplots(n_axes, 1, figsize=(12, 2.3 * n_axes + 0.5), sharex=True)
+    a1, a2, a3 = axes[0], axes[1], axes[2]
+    if terrain is not None:
+        for a, b, terr in _terrain_spans(t, terrain):
+            for ax in axes:
+                ax.axvspan(a, b, color=TERRAIN_COLORS[terr], alpha=0.12, lw=0)
+            a1.text(
+                (a + b) / 2,
+                1.02,
+                TERRAIN_TAGS[terr],
+                transform=a1.get_xaxis_transform(),
+                ha="center",
+                fontsize=8,
+            )
+    a1.plot(t, np.degrees(q[:, 0]), lw=0.7, label="left")
+    a1.plot(t, np.degrees(q[:, 1]), lw=0.7, label="right")
+    a1.set_ylabel("hip angle (°)")
+    a1.legend(loc="upper right", fontsize=8)
+    a2.plot(t, tau[:, 0], lw=0.7)
+    a2.plot(t, tau[:, 1], lw=0.7)
+    a2.set_ylabel("torque (N·m)")
+    a3.plot(t, beta, color="k", lw=1.0)
+    a3.set_ylabel("β (N·m·s/rad)")
+    if windows:
+        wt = [w[0] for w in windows]
+        a3.plot(wt, [w[1] for w in windows], "o", color="#c44e52", ms=4, label="window β")
+        axes[3].plot(wt, [np.nan if w[2] is None else w[2] for w in windows], "o-", ms=4)
+        axes[3].set_ylabel("objective f")
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def negative_power_figure(
+    tags: list[str], values: list[float], terrains: list[Terrain], path: Path
+) -> Path:
+    """Negative power area per terrain (paper Fig. 8)."""
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.bar(tags, values, color=[TERRAIN_COLORS[t] for t in terrains])
+    ax.set_ylabel("negative power area (%)")
+    ax.set_title("Fig. 8 — negative power per terrain")
+    return _save(fig, path)
 
 
 def course_figures(log: RunLog, res: CourseResult, out: Path) -> list[Path]:
     """Figs. 7–8: hip angle and torque over the course with terrain tags; negative power %."""
     out.mkdir(parents=True, exist_ok=True)
-    t = log.t_s
-    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(12, 7), sharex=True)
-    for a, b, terr in _terrain_spans(log):
-        for ax in (a1, a2, a3):
-            ax.axvspan(a, b, color=TERRAIN_COLORS[terr], alpha=0.12, lw=0)
-        a1.text(
-            (a + b) / 2,
-            1.02,
-            TERRAIN_TAGS[terr],
-            transform=a1.get_xaxis_transform(),
-            ha="center",
-            fontsize=8,
-        )
-    a1.plot(t, np.degrees(log.q[:, 0]), lw=0.7, label="left")
-    a1.plot(t, np.degrees(log.q[:, 1]), lw=0.7, label="right")
-    a1.set_ylabel("hip angle (°)")
-    a1.legend(loc="upper right", fontsize=8)
-    a2.plot(t, log.tau_applied[:, 0], lw=0.7)
-    a2.plot(t, log.tau_applied[:, 1], lw=0.7)
-    a2.set_ylabel("torque (N·m)")
-    a3.plot(t, log.beta, color="k", lw=1.0)
-    a3.set_ylabel("β (N·m·s/rad)")
-    a3.set_xlabel("time (s)")
-    fig.suptitle(f"Fig. 7 — course {res.course!r}, subject {res.subject.subject_id}")
-    paths = [_save(fig, out / "fig7_course.png")]
-
-    fig, ax = plt.subplots(figsize=(5, 3.5))
     ts = res.terrains
-    ax.bar(
-        [s.tag for s in ts],
-        [s.negative_power_pct for s in ts],
-        color=[TERRAIN_COLORS[Terrain(s.terrain)] for s in ts],
-    )
-    ax.set_ylabel("negative power area (%)")
-    ax.set_title("Fig. 8 — negative power per terrain")
-    paths.append(_save(fig, out / "fig8_negative_power.png"))
-    return paths
+    return [
+        timeline_figure(
+            log.t_s,
+            log.q,
+            log.tau_applied,
+            log.beta,
+            log.truth.terrain,
+            f"Fig. 7 — course {res.course!r}, subject {res.subject.subject_id}",
+            out / "fig7_course.png",
+        ),
+        negative_power_figure(
+            [s.tag for s in ts],
+            [s.negative_power_pct for s in ts],
+            [Terrain(s.terrain) for s in ts],
+            out / "fig8_negative_power.png",
+        ),
+    ]
+
+
+def profiles_figure(profiles: dict[str, tuple[list[float], list[float]]], path: Path) -> Path:
+    """Mean torque and power profiles over the gait cycle, one line per terrain (or bout)."""
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.6))
+    for name, (torque, power) in profiles.items():
+        a1.plot(GAIT, torque, label=name)
+        a2.plot(GAIT, power, label=name)
+    for ax in (a1, a2):
+        ax.axhline(0.0, color="k", lw=0.5)
+        ax.set_xlabel("gait cycle (%)")
+    a1.set_ylabel("torque (N·m)")
+    a2.set_ylabel("power (W/kg)")
+    a1.legend(fontsize=8)
+    fig.suptitle("Torque and power profiles over the gait cycle")
+    return _save(fig, path)
 
 
 def sweep_figure(res: SweepResult, out: Path) -> Path:

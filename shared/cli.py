@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("ground_station.cli_record", "record negdamp/** to a crash-safe MCAP file"),
     "recover": ("ground_station.cli_recover", "turn a truncated recording into a valid one"),
     "replay": ("ground_station.cli_replay", "replay a recording: to Zenoh, or re-run it offline"),
+    "analyze": ("ground_station.cli_analyze", "the paper's metrics and a report for a recording"),
     "sim": ("ground_station.cli_sim", "offline simulation: treadmill protocol, course, β sweep"),
     "config": ("ground_station.cli_config", "show the default configuration or check a file"),
     "demo": ("ground_station.cli_demo", "the main job: run the multi-terrain demo"),

@@ -1,0 +1,155 @@
+"""Recordings read back and analysed: the report, and clear errors for bad files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from mcap.writer import Writer
+
+from device.sim.runner import simulate
+from ground_station.recorder import McapSink
+from shared import protocol
+from shared.config import SubjectConfig, default_course
+from tests.conftest import negdamp
+
+
+def _write_session(path: Path, seconds: float = 40.0) -> int:
+    """A recording of a simulated run, written with the recorder's own sink."""
+    subject = SubjectConfig(subject_id="r", height_m=1.73, mass_kg=65.8)
+    log = simulate(subject, default_course(), beta=2.0, seed=3, duration_s=seconds)
+    sink = McapSink(path, {"software": "test"})
+    n = log.n - log.n % 10
+    for seq, k in enumerate(range(0, n, 10), start=1):
+        sl = slice(k, k + 10)
+        tr = log.truth
+        b = protocol.TelemetryBatch(
+            seq=seq,
+            t_mono_s=1000.0 + k / 500.0,
+            device_id="exo1",
+            tick0=k,
+            t_s=log.t_s[sl].tolist(),
+            q_left=log.q[sl, 0].tolist(),
+            q_right=log.q[sl, 1].tolist(),
+            dq_raw_left=log.dq_raw[sl, 0].tolist(),
+            dq_raw_right=log.dq_raw[sl, 1].tolist(),
+            dq_filt_left=log.dq_filt[sl, 0].tolist(),
+            dq_filt_right=log.dq_filt[sl, 1].tolist(),
+            stance=log.stance[sl].tolist(),
+            tau_cmd_left=log.tau_cmd[sl, 0].tolist(),
+            tau_cmd_right=log.tau_cmd[sl, 1].tolist(),
+            tau_applied_left=log.tau_applied[sl, 0].tolist(),
+            tau_applied_right=log.tau_applied[sl, 1].tolist(),
+            beta=log.beta[sl].tolist(),
+            beta_cmd_seq=[0] * 10,
+            flags=log.flags[sl].tolist(),
+            fault=[0] * 10,
+            state=[1] * 10,
+            truth=protocol.Truth(
+                terrain=tr.terrain[sl].tolist(),
+                phase_left=tr.phase[sl, 0].tolist(),
+                phase_right=tr.phase[sl, 1].tolist(),
+                heel_strike_left=tr.heel_strike[sl, 0].tolist(),
+                heel_strike_right=tr.heel_strike[sl, 1].tolist(),
+                human_power_left_w=tr.human_power_w[sl, 0].tolist(),
+                human_power_right_w=tr.human_power_w[sl, 1].tolist(),
+                metabolic_w=tr.metabolic_w[sl].tolist(),
+            ),
+        )
+        sink.write("negdamp/exo1/telemetry", protocol.TELEMETRY.encode(b), k * 2_000_000, k)
+    sink.close()
+    return n
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
+    path = tmp_path_factory.mktemp("rec") / "session.mcap"
+    return path, _write_session(path)
+
+
+def test_analyze_writes_table_json_csv_and_a_self_contained_report(
+    session: tuple[Path, int], tmp_path: Path
+) -> None:
+    path, n = session
+    proc = negdamp(
+        "analyze", str(path), "--out", str(tmp_path / "a"), "--json", str(tmp_path / "a.json")
+    )
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads((tmp_path / "a.json").read_text())[0]
+    assert rep["samples"] == n
+    tags = {r["tag"] for r in rep["terrains"]}
+    assert {"FW", "SA"} <= tags
+    fw = next(r for r in rep["terrains"] if r["tag"] == "FW")
+    assert fw["beta_mean"] == pytest.approx(2.0)
+    assert 95.0 < fw["cadence_steps_min"] < 112.0
+    assert 0.0 <= fw["negative_power_pct"] < 5.0
+    assert 0.05 < fw["peak_torque_nm_kg"] < 0.3
+    assert f"{fw['negative_power_pct']:.2f}" in proc.stdout
+    csv_rows = (tmp_path / "a" / "metrics.csv").read_text().splitlines()
+    assert csv_rows[0].startswith("device,terrain")
+    assert len(csv_rows) == 1 + len(rep["terrains"])
+    page = (tmp_path / "a" / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == len(rep["figures"]) >= 2
+    assert "<script" not in page  # self-contained and static
+
+
+def test_replay_resimulate_of_a_recording_is_exact(
+    session: tuple[Path, int], tmp_path: Path
+) -> None:
+    path, n = session
+    proc = negdamp("replay", str(path), "--resimulate", "--json", str(tmp_path / "r.json"))
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads((tmp_path / "r.json").read_text())["exo1"]
+    assert r["identical"] is True
+    assert r["samples"] == n
+
+
+def _clean_error(proc, *needles: str) -> None:  # type: ignore[no-untyped-def]
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr
+    for s in needles:
+        assert s in proc.stderr, proc.stderr
+
+
+def test_truncated_recording_is_read_up_to_where_it_ends(
+    session: tuple[Path, int], tmp_path: Path
+) -> None:
+    path, n = session
+    cut = tmp_path / "cut.mcap"
+    data = path.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    proc = negdamp(
+        "analyze", str(cut), "--out", str(tmp_path / "a"), "--json", str(tmp_path / "a.json")
+    )
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads((tmp_path / "a.json").read_text())[0]["samples"]
+    assert 0 < got < n
+
+
+def test_not_mcap_unknown_schema_and_corrupt_message_are_clear_errors(tmp_path: Path) -> None:
+    notes = tmp_path / "notes.mcap"
+    notes.write_text("hello")
+    _clean_error(negdamp("analyze", str(notes)), str(notes), "not an MCAP file")
+
+    foreign = tmp_path / "foreign.mcap"
+    with foreign.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("geometry_msgs/Pose", "ros2msg", b"float64 x")
+        ch = w.register_channel("/pose", "cdr", sid)
+        w.add_message(ch, 1, b"\x00" * 8, 1)
+        w.finish()
+    _clean_error(negdamp("analyze", str(foreign)), str(foreign), "'/pose'")
+
+    corrupt = tmp_path / "corrupt.mcap"
+    sink = McapSink(corrupt, {})
+    sink.write("negdamp/exo1/telemetry", b'{"v": 1, "seq": 1, "t_mono_s": 1', 123, 0)
+    sink.close()
+    _clean_error(
+        negdamp("replay", str(corrupt), "--resimulate"),
+        str(corrupt),
+        "negdamp/exo1/telemetry",
+        "123 ns",
+        "malformed",
+    )
