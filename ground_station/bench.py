@@ -29,8 +29,10 @@ from device.sim.runner import simulate
 from device.timing import MonotonicClock, naive_sleep_loop, run_cyclictest
 from ground_station import offline
 from ground_station.output import table, write_json
+from ground_station.recorder import McapSink
 from ground_station.tuner import step_time_ms
-from shared.config import ControllerConfig, default_course
+from shared import protocol
+from shared.config import ControllerConfig, CourseConfig, Segment, Terrain, default_course
 from shared.errors import NegdampError
 
 
@@ -339,12 +341,134 @@ def bench_system(repeats: int) -> list[BenchResult]:
     ]
 
 
+def _session_batches(seconds: float) -> list[bytes]:
+    """Telemetry of a simulated run, encoded as the device sends it (10 ticks per batch)."""
+    subject = offline.draw_subjects(1, 0)[0]
+    course = CourseConfig(
+        name="bench", segments=[Segment(terrain=Terrain.LEVEL, duration_s=seconds)]
+    )
+    log = simulate(subject, course, beta=2.0)
+    out = []
+    tr = log.truth
+    for seq, k in enumerate(range(0, log.n - 9, 10), start=1):
+        sl = slice(k, k + 10)
+        b = protocol.TelemetryBatch(
+            seq=seq,
+            t_mono_s=k / 500.0,
+            device_id="exo1",
+            tick0=k,
+            t_s=log.t_s[sl].tolist(),
+            q_left=log.q[sl, 0].tolist(),
+            q_right=log.q[sl, 1].tolist(),
+            dq_raw_left=log.dq_raw[sl, 0].tolist(),
+            dq_raw_right=log.dq_raw[sl, 1].tolist(),
+            dq_filt_left=log.dq_filt[sl, 0].tolist(),
+            dq_filt_right=log.dq_filt[sl, 1].tolist(),
+            stance=log.stance[sl].tolist(),
+            tau_cmd_left=log.tau_cmd[sl, 0].tolist(),
+            tau_cmd_right=log.tau_cmd[sl, 1].tolist(),
+            tau_applied_left=log.tau_applied[sl, 0].tolist(),
+            tau_applied_right=log.tau_applied[sl, 1].tolist(),
+            beta=log.beta[sl].tolist(),
+            beta_cmd_seq=[1] * 10,
+            flags=log.flags[sl].tolist(),
+            fault=[0] * 10,
+            state=[1] * 10,
+            truth=protocol.Truth(
+                terrain=tr.terrain[sl].tolist(),
+                phase_left=tr.phase[sl, 0].tolist(),
+                phase_right=tr.phase[sl, 1].tolist(),
+                heel_strike_left=tr.heel_strike[sl, 0].tolist(),
+                heel_strike_right=tr.heel_strike[sl, 1].tolist(),
+                human_power_left_w=tr.human_power_w[sl, 0].tolist(),
+                human_power_right_w=tr.human_power_w[sl, 1].tolist(),
+                metabolic_w=tr.metabolic_w[sl].tolist(),
+            ),
+        )
+        out.append(protocol.TELEMETRY.encode(b))
+    return out
+
+
+def bench_recording(repeats: int) -> list[BenchResult]:
+    """Recorder cost per second of 500 Hz telemetry (writing only: the sink), file size per
+    minute, and reading a 10-minute recording back into ``analyze``."""
+    minute = _session_batches(60.0)
+    with tempfile.TemporaryDirectory(prefix="negdamp-bench-") as tmp:
+        path = Path(tmp) / "m.mcap"
+        t0 = time.process_time()
+        sink = McapSink(path, {})
+        for i, b in enumerate(minute):
+            sink.write("negdamp/exo1/telemetry", b, i * 20_000_000, i)
+        sink.close()
+        cpu_pct = 100.0 * (time.process_time() - t0) / 60.0
+        mb_min = path.stat().st_size / 1e6
+        ten = Path(tmp) / "ten.mcap"
+        sink = McapSink(ten, {})
+        decoded = [protocol.TELEMETRY.decode(b) for b in minute]
+        for rep in range(10):
+            for i, batch in enumerate(decoded):
+                # Ten minutes: the same minute again, shifted in ticks and time.
+                moved = msgspec.structs.replace(
+                    batch, tick0=batch.tick0 + rep * 30_000, t_s=[t + 60.0 * rep for t in batch.t_s]
+                )
+                sink.write(
+                    "negdamp/exo1/telemetry",
+                    protocol.TELEMETRY.encode(moved),
+                    (rep * 3000 + i) * 20_000_000,
+                    i,
+                )
+        sink.close()
+        from ground_station.recording import load  # noqa: PLC0415
+        from ground_station.report import analyze_device  # noqa: PLC0415
+
+        t0 = time.perf_counter()
+        recs = load(ten)
+        analyze_device(recs["exo1"], 65.8, Path(tmp))
+        analyze_s = time.perf_counter() - t0
+    return [
+        BenchResult(
+            name="recorder CPU at 500 Hz (MCAP writing)",
+            value=cpu_pct,
+            unit="% of a core",
+            baseline="",
+            baseline_value=None,
+            ratio=None,
+            target="≤ 3 %",
+            ok=cpu_pct <= 3.0,
+            repeats=1,
+        ),
+        BenchResult(
+            name="recording size",
+            value=mb_min,
+            unit="MB/min",
+            baseline="",
+            baseline_value=None,
+            ratio=None,
+            target="(zstd, 16 KiB chunks)",
+            ok=None,
+            repeats=1,
+        ),
+        BenchResult(
+            name="10-min recording into analyze",
+            value=analyze_s,
+            unit="s",
+            baseline="",
+            baseline_value=None,
+            ratio=None,
+            target="≤ 5 s",
+            ok=analyze_s <= 5.0,
+            repeats=1,
+        ),
+    ]
+
+
 BENCHMARKS: dict[str, Callable[[int], BenchResult | list[BenchResult]]] = {
     "controller": bench_controller,
     "course": bench_course,
     "treadmill": bench_treadmill,
     "tuner": bench_tuner,
     "system": bench_system,
+    "recording": bench_recording,
 }
 
 
