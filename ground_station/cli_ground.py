@@ -40,6 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="record negdamp/** here (default OUT/recording.mcap with --out)",
     )
     parser.add_argument("--no-record", action="store_true", help="do not record")
+    parser.add_argument(
+        "--observe",
+        action="store_true",
+        help="command nothing: score the windows of the β commands seen on the "
+        "wire (e.g. a replay)",
+    )
     add_zenoh_arguments(parser)
 
 
@@ -74,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         if record
         else None
     )
-    station = Station(cfg, session, study_dir=study_dir, out_dir=out)
+    station = Station(cfg, session, study_dir=study_dir, out_dir=out, observe=args.observe)
     where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or "default endpoints"
     print(
         f"negdamp ground {cfg.station_id}: tuning {cfg.devices!r} for user {cfg.user_id}, "

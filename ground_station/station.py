@@ -75,7 +75,8 @@ class Window:
 @dataclass
 class DeviceTrack:
     device_id: str
-    tuner: Tuner
+    tuner: Tuner | None
+    """None when observing."""
     last_seq: int = 0
     samples: int = 0
     batches: int = 0
@@ -114,6 +115,7 @@ class Station:
         out_dir: Path | None,
         clock: Callable[[], float] = time.monotonic,
         keep_telemetry: bool = True,
+        observe: bool = False,
     ) -> None:
         self.cfg = cfg
         self.session = session
@@ -121,20 +123,29 @@ class Station:
         self.out_dir = out_dir
         self.clock = clock
         self.keep = keep_telemetry
+        self.observe = observe
+        """Observe only: follow the β commands seen on the wire (a replay, another station) and
+        score the windows they lead to, exactly as a tuning station would, commanding nothing."""
         self.epoch = int(time.time() * 1000)  # ordering across restarts only (DESIGN §6)
         self.cmd_seq = 0
         self.tracks: dict[str, DeviceTrack] = {}
         self.rejected: dict[str, int] = {}
         self.fs = 500.0
+        # Observing, commands and telemetry come through one subscriber, in the order sent.
         self._telemetry = session.declare_subscriber(
-            keys.ALL_TELEMETRY, zenoh.handlers.RingChannel(20000)
+            keys.ALL if observe else keys.ALL_TELEMETRY, zenoh.handlers.RingChannel(20000)
         )
         self._status = session.declare_subscriber(keys.ALL_STATUS, zenoh.handlers.RingChannel(1000))
         self._events = session.declare_subscriber(keys.ALL_EVENTS, zenoh.handlers.RingChannel(1000))
         self._alive = session.liveliness().declare_subscriber(
             keys.ALL_DEVICES_ALIVE, zenoh.handlers.RingChannel(1000), history=True
         )
-        self._token = session.liveliness().declare_token(keys.station_alive(cfg.station_id))
+        # An observer is not a station the devices may rely on: it holds no liveliness token.
+        self._token = (
+            None
+            if observe
+            else session.liveliness().declare_token(keys.station_alive(cfg.station_id))
+        )
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._windows_file = None
         self._events_file = None
@@ -151,6 +162,9 @@ class Station:
 
     def _track(self, device_id: str) -> DeviceTrack:
         tr = self.tracks.get(device_id)
+        if tr is None and self.observe:
+            tr = DeviceTrack(device_id=device_id, tuner=None)
+            self.tracks[device_id] = tr
         if tr is None:
             t = self.cfg.tuner
             tuner = Tuner(
@@ -176,6 +190,7 @@ class Station:
         return tr
 
     def _next_trial(self, tr: DeviceTrack, origin: float | None = None) -> None:
+        assert tr.tuner is not None, "an observing station asks no tuner"
         prop = tr.tuner.ask()
         self.cmd_seq += 1
         now = self.clock()
@@ -212,20 +227,25 @@ class Station:
         ended = self.clock()
         t_tune = time.perf_counter()
         if objective is not None:
-            tr.tuner.tell(w.trial, objective)
+            if tr.tuner is not None:
+                tr.tuner.tell(w.trial, objective)
             tr.windows_scored += 1
             tr.last_objective = objective
             state = "scored"
         else:
-            tr.tuner.fail(w.trial, reason)
+            if tr.tuner is not None:
+                tr.tuner.fail(w.trial, reason)
             tr.windows_failed += 1
             tr.failed_reasons[reason] = tr.failed_reasons.get(reason, 0) + 1
             state = "failed"
         t_start = w.t[0] if w.t else w.applied_t
         t_end = w.t[-1] if w.t else w.applied_t
         terrain = int(np.bincount(w.terrain).argmax()) if w.terrain else None
-        self._next_trial(tr, origin=ended)
-        tr.tuner_ms.append((time.perf_counter() - t_tune) * 1e3)
+        if self.observe:
+            tr.window = None  # until the next command is seen
+        else:
+            self._next_trial(tr, origin=ended)
+            tr.tuner_ms.append((time.perf_counter() - t_tune) * 1e3)
         tr.window_count += 1
         rec = protocol.TunerWindow(
             seq=tr.window_count,
@@ -246,7 +266,8 @@ class Station:
             terrain=terrain,
         )
         payload = protocol.TUNER_WINDOW.encode(rec)
-        self._pubs[tr.device_id + "/tuner"].put(payload)
+        if not self.observe:
+            self._pubs[tr.device_id + "/tuner"].put(payload)
         if self._windows_file is not None:
             self._windows_file.write(payload + b"\n")
             self._windows_file.flush()
@@ -257,7 +278,12 @@ class Station:
         self.rejected[reason.value] = self.rejected.get(reason.value, 0) + 1
 
     def on_telemetry(self, sample: zenoh.Sample) -> None:
-        dev = keys.device_of(str(sample.key_expr))
+        key = str(sample.key_expr)
+        if self.observe and not key.endswith("/telemetry"):
+            if key.endswith("/cmd/beta"):
+                self.on_command(sample)
+            return
+        dev = keys.device_of(key)
         if dev is None or not self._wanted(dev):
             return
         try:
@@ -304,7 +330,8 @@ class Station:
         terrain = b.truth.terrain if b.truth is not None else None
         for i in range(len(b)):
             w = tr.window
-            assert w is not None
+            if w is None:  # observing, and the next command has not been seen yet
+                return
             t = b.t_s[i]
             applied = abs(b.beta[i] - w.beta) < 1e-9 and b.beta_cmd_seq[i] == w.cmd_seq
             if w.phase == "wait":
@@ -337,7 +364,12 @@ class Station:
             if len(w.t) >= round(tcfg.window_s * self.fs):
                 self._score(tr)
         w = tr.window
-        if w is not None and w.phase == "wait" and now - w.resent_at > RESEND_S:
+        if (
+            not self.observe
+            and w is not None
+            and w.phase == "wait"
+            and now - w.resent_at > RESEND_S
+        ):
             w.resent_at = now
             self._publish_beta(tr)
 
@@ -397,6 +429,23 @@ class Station:
                 # The open window can never complete: fail it now (the next trial waits).
                 self._finish(tr, objective=None, rom=None, jerk=None, reason="device lost")
 
+    def on_command(self, sample: zenoh.Sample) -> None:
+        """Observing: a β command seen on the wire opens the next trial's window."""
+        dev = keys.device_of(str(sample.key_expr))
+        if dev is None or not self._wanted(dev):
+            return
+        try:
+            cmd = protocol.BETA_COMMAND.decode(sample.payload.to_bytes())
+        except Rejected as exc:
+            self._reject(exc.reason)
+            return
+        tr = self._track(dev)
+        w = tr.window
+        if w is not None and w.cmd_seq == cmd.seq:
+            return  # a re-sent command
+        now = self.clock()
+        tr.window = Window(cmd.trial, cmd.beta, cmd.seq, now, now, now)
+
     def poll(self) -> int:
         """Handle everything queued; returns how many messages were handled."""
         n = 0
@@ -444,8 +493,8 @@ class Station:
                 "windows_scored": tr.windows_scored,
                 "windows_failed": tr.windows_failed,
                 "failed_reasons": tr.failed_reasons,
-                "trials": len(tr.tuner.history()),
-                "study": tr.tuner.study_name,
+                "trials": len(tr.tuner.history()) if tr.tuner else None,
+                "study": tr.tuner.study_name if tr.tuner else None,
                 "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
                 "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
                 "round_trip_ms_p50": float(np.percentile(rtt, 50)) if rtt.size else None,
@@ -457,7 +506,9 @@ class Station:
                 "first_apply_ms": None if tr.first_apply_s is None else tr.first_apply_s * 1e3,
                 "tuner_ms": [round(x, 2) for x in tr.tuner_ms],
                 "apply_ms": [round(x * 1e3, 2) for x in tr.apply_delays_s],
-                "best": msgspec.to_builtins(tr.tuner.best()) if tr.tuner.best() else None,
+                "best": (
+                    msgspec.to_builtins(best) if tr.tuner and (best := tr.tuner.best()) else None
+                ),
                 "last_status": msgspec.to_builtins(tr.last_status) if tr.last_status else None,
             }
         return out
@@ -482,9 +533,11 @@ class Station:
             sub.undeclare()
         for pub in self._pubs.values():
             pub.undeclare()
-        self._token.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
         for tr in self.tracks.values():
-            tr.tuner.close()
+            if tr.tuner is not None:
+                tr.tuner.close()
         for f in (self._windows_file, self._events_file):
             if f is not None:
                 f.close()

@@ -107,6 +107,46 @@ def test_demo_tunes_over_zenoh_for_30_s(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     assert json.loads((tmp_path / "r6.json").read_text())["exo1"]["identical"] is False
     tuned = windows(tmp_path / "d" / "ground" / "windows.jsonl")
+    # A station fed by a replay of the recording (observing: it commands nothing) scores the
+    # same windows, to the last digit.
+    port = free_port()
+    with processes() as procs:
+        procs.append(
+            Proc(
+                [
+                    "ground",
+                    "--observe",
+                    "--listen",
+                    endpoint(port),
+                    "--quiet",
+                    "--no-record",
+                    "--out",
+                    str(tmp_path / "obs"),
+                    "--study-dir",
+                    str(tmp_path / "obs_studies"),
+                ],
+                tmp_path / "obs.log",
+            )
+        )
+        wait_listening(port)
+        time.sleep(0.5)  # bounded: the observer's subscriptions reach the replayer's session
+        proc = negdamp(
+            "replay", str(rec), "--to", "zenoh", "--speed", "0", "--connect", endpoint(port)
+        )
+        assert proc.returncode == 0, proc.stderr
+        seen = wait_for(
+            "the observer's windows",
+            lambda: (
+                (w := windows(tmp_path / "obs" / "windows.jsonl"))
+                and len(w) >= len(tuned) - 1
+                and w
+            ),
+            20.0,
+        )
+    # (The original's last window was cut by the device's shutdown; the replay ends with it, so
+    # the observer need not close that one.)
+    keyed = [(w["state"], w["beta"], w["objective"]) for w in tuned]
+    assert [(w["state"], w["beta"], w["objective"]) for w in seen][: len(tuned) - 1] == keyed[:-1]
     scored = [w for w in tuned if w["state"] == "scored"]
     assert len(scored) == s["windows_scored"]
     for w in scored:
