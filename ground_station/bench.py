@@ -30,6 +30,7 @@ from device.timing import MonotonicClock, naive_sleep_loop, run_cyclictest
 from ground_station import offline
 from ground_station.output import table, write_json
 from ground_station.recorder import McapSink
+from ground_station.recording import batches_from_run
 from ground_station.tuner import step_time_ms
 from shared import protocol
 from shared.config import ControllerConfig, CourseConfig, Segment, Terrain, default_course
@@ -343,50 +344,11 @@ def bench_system(repeats: int) -> list[BenchResult]:
 
 def _session_batches(seconds: float) -> list[bytes]:
     """Telemetry of a simulated run, encoded as the device sends it (10 ticks per batch)."""
-    subject = offline.draw_subjects(1, 0)[0]
     course = CourseConfig(
         name="bench", segments=[Segment(terrain=Terrain.LEVEL, duration_s=seconds)]
     )
-    log = simulate(subject, course, beta=2.0)
-    out = []
-    tr = log.truth
-    for seq, k in enumerate(range(0, log.n - 9, 10), start=1):
-        sl = slice(k, k + 10)
-        b = protocol.TelemetryBatch(
-            seq=seq,
-            t_mono_s=k / 500.0,
-            device_id="exo1",
-            tick0=k,
-            t_s=log.t_s[sl].tolist(),
-            q_left=log.q[sl, 0].tolist(),
-            q_right=log.q[sl, 1].tolist(),
-            dq_raw_left=log.dq_raw[sl, 0].tolist(),
-            dq_raw_right=log.dq_raw[sl, 1].tolist(),
-            dq_filt_left=log.dq_filt[sl, 0].tolist(),
-            dq_filt_right=log.dq_filt[sl, 1].tolist(),
-            stance=log.stance[sl].tolist(),
-            tau_cmd_left=log.tau_cmd[sl, 0].tolist(),
-            tau_cmd_right=log.tau_cmd[sl, 1].tolist(),
-            tau_applied_left=log.tau_applied[sl, 0].tolist(),
-            tau_applied_right=log.tau_applied[sl, 1].tolist(),
-            beta=log.beta[sl].tolist(),
-            beta_cmd_seq=[1] * 10,
-            flags=log.flags[sl].tolist(),
-            fault=[0] * 10,
-            state=[1] * 10,
-            truth=protocol.Truth(
-                terrain=tr.terrain[sl].tolist(),
-                phase_left=tr.phase[sl, 0].tolist(),
-                phase_right=tr.phase[sl, 1].tolist(),
-                heel_strike_left=tr.heel_strike[sl, 0].tolist(),
-                heel_strike_right=tr.heel_strike[sl, 1].tolist(),
-                human_power_left_w=tr.human_power_w[sl, 0].tolist(),
-                human_power_right_w=tr.human_power_w[sl, 1].tolist(),
-                metabolic_w=tr.metabolic_w[sl].tolist(),
-            ),
-        )
-        out.append(protocol.TELEMETRY.encode(b))
-    return out
+    log = simulate(offline.draw_subjects(1, 0)[0], course, beta=2.0)
+    return [protocol.TELEMETRY.encode(b) for b in batches_from_run(log)]
 
 
 def bench_recording(repeats: int) -> list[BenchResult]:

@@ -16,6 +16,7 @@ import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
+from device.sim.runner import RunLog
 from ground_station.recorder import _KINDS as CODECS
 from ground_station.recorder import kind_of
 from shared import protocol
@@ -152,3 +153,50 @@ def columns(batches: list[protocol.TelemetryBatch]) -> dict[str, np.ndarray]:
         for name in TRUTH:
             cols[name] = np.concatenate([np.asarray(getattr(b.truth, name)) for b in bs])
     return cols
+
+
+def batches_from_run(
+    log: RunLog, device_id: str = "exo1", batch: int = 10
+) -> list[protocol.TelemetryBatch]:
+    """A simulated run as the telemetry batches a device would have sent (with ground truth):
+    for writing recordings without running the two processes (benchmarks, tests)."""
+    tr = log.truth
+    out = []
+    for seq, k in enumerate(range(0, log.n - batch + 1, batch), start=1):
+        sl = slice(k, k + batch)
+        out.append(
+            protocol.TelemetryBatch(
+                seq=seq,
+                t_mono_s=1000.0 + k / log.fs_hz,
+                device_id=device_id,
+                tick0=k,
+                t_s=log.t_s[sl].tolist(),
+                q_left=log.q[sl, 0].tolist(),
+                q_right=log.q[sl, 1].tolist(),
+                dq_raw_left=log.dq_raw[sl, 0].tolist(),
+                dq_raw_right=log.dq_raw[sl, 1].tolist(),
+                dq_filt_left=log.dq_filt[sl, 0].tolist(),
+                dq_filt_right=log.dq_filt[sl, 1].tolist(),
+                stance=log.stance[sl].tolist(),
+                tau_cmd_left=log.tau_cmd[sl, 0].tolist(),
+                tau_cmd_right=log.tau_cmd[sl, 1].tolist(),
+                tau_applied_left=log.tau_applied[sl, 0].tolist(),
+                tau_applied_right=log.tau_applied[sl, 1].tolist(),
+                beta=log.beta[sl].tolist(),
+                beta_cmd_seq=[1] * batch,
+                flags=log.flags[sl].tolist(),
+                fault=[0] * batch,
+                state=[int(protocol.DeviceState.ASSISTING)] * batch,
+                truth=protocol.Truth(
+                    terrain=tr.terrain[sl].tolist(),
+                    phase_left=tr.phase[sl, 0].tolist(),
+                    phase_right=tr.phase[sl, 1].tolist(),
+                    heel_strike_left=tr.heel_strike[sl, 0].tolist(),
+                    heel_strike_right=tr.heel_strike[sl, 1].tolist(),
+                    human_power_left_w=tr.human_power_w[sl, 0].tolist(),
+                    human_power_right_w=tr.human_power_w[sl, 1].tolist(),
+                    metabolic_w=tr.metabolic_w[sl].tolist(),
+                ),
+            )
+        )
+    return out

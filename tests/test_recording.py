@@ -10,6 +10,7 @@ from mcap.writer import Writer
 
 from device.sim.runner import simulate
 from ground_station.recorder import McapSink
+from ground_station.recording import batches_from_run
 from shared import protocol
 from shared.config import SubjectConfig, default_course
 from tests.conftest import negdamp
@@ -20,46 +21,11 @@ def _write_session(path: Path, seconds: float = 40.0) -> int:
     subject = SubjectConfig(subject_id="r", height_m=1.73, mass_kg=65.8)
     log = simulate(subject, default_course(), beta=2.0, seed=3, duration_s=seconds)
     sink = McapSink(path, {"software": "test"})
-    n = log.n - log.n % 10
-    for seq, k in enumerate(range(0, n, 10), start=1):
-        sl = slice(k, k + 10)
-        tr = log.truth
-        b = protocol.TelemetryBatch(
-            seq=seq,
-            t_mono_s=1000.0 + k / 500.0,
-            device_id="exo1",
-            tick0=k,
-            t_s=log.t_s[sl].tolist(),
-            q_left=log.q[sl, 0].tolist(),
-            q_right=log.q[sl, 1].tolist(),
-            dq_raw_left=log.dq_raw[sl, 0].tolist(),
-            dq_raw_right=log.dq_raw[sl, 1].tolist(),
-            dq_filt_left=log.dq_filt[sl, 0].tolist(),
-            dq_filt_right=log.dq_filt[sl, 1].tolist(),
-            stance=log.stance[sl].tolist(),
-            tau_cmd_left=log.tau_cmd[sl, 0].tolist(),
-            tau_cmd_right=log.tau_cmd[sl, 1].tolist(),
-            tau_applied_left=log.tau_applied[sl, 0].tolist(),
-            tau_applied_right=log.tau_applied[sl, 1].tolist(),
-            beta=log.beta[sl].tolist(),
-            beta_cmd_seq=[0] * 10,
-            flags=log.flags[sl].tolist(),
-            fault=[0] * 10,
-            state=[1] * 10,
-            truth=protocol.Truth(
-                terrain=tr.terrain[sl].tolist(),
-                phase_left=tr.phase[sl, 0].tolist(),
-                phase_right=tr.phase[sl, 1].tolist(),
-                heel_strike_left=tr.heel_strike[sl, 0].tolist(),
-                heel_strike_right=tr.heel_strike[sl, 1].tolist(),
-                human_power_left_w=tr.human_power_w[sl, 0].tolist(),
-                human_power_right_w=tr.human_power_w[sl, 1].tolist(),
-                metabolic_w=tr.metabolic_w[sl].tolist(),
-            ),
-        )
-        sink.write("negdamp/exo1/telemetry", protocol.TELEMETRY.encode(b), k * 2_000_000, k)
+    batches = batches_from_run(log)
+    for b in batches:
+        sink.write("negdamp/exo1/telemetry", protocol.TELEMETRY.encode(b), b.tick0 * 2_000_000, 0)
     sink.close()
-    return n
+    return 10 * len(batches)
 
 
 @pytest.fixture(scope="module")
