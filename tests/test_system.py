@@ -326,10 +326,16 @@ def test_bad_beta_commands_are_rejected_counted_and_never_applied(tmp_path: Path
             assert betas
             assert all(1.0 <= x <= 2.5 for x in betas if x > 0.0)
             assert max(betas) <= 2.0 + 1e-12
-            st = obs.last_status()
-            assert st is not None
-            assert abs(st.loop.rate_hz - 500.0) < 2.5
+            # The loop kept its rate through the flood: its mean over the first 6 s (the flood
+            # included) is within 0.5 % of 500 Hz, and it is still assisting, fault-free.
+            st = wait_for(
+                "6 s of loop statistics",
+                lambda: (s := obs.last_status()) and s.loop.ticks >= 3000 and s,
+                20.0,
+            )
+            assert abs(st.loop.rate_hz - 500.0) < 2.5, st.loop
             assert st.state == "assisting"
+            assert st.fault == 0
         finally:
             obs.close()
 
