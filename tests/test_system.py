@@ -466,3 +466,21 @@ def test_replay_to_zenoh_keeps_the_recorded_timing(tmp_path: Path) -> None:
     # here the replay is held to what the link allows: see the recording issue's note.
     assert np.percentile(err_ms, 50) <= 0.5, np.percentile(err_ms, [50, 99, 100])
     assert np.percentile(err_ms, 99) <= 5.0, np.percentile(err_ms, [50, 99, 100])
+
+
+def test_operator_stop_and_resume_from_the_command_line(tmp_path: Path) -> None:
+    port = free_port()
+    with processes() as procs:
+        _device(procs, tmp_path, port, 30.0)
+        proc = negdamp("command", "exo1", "stop", "--connect", endpoint(port), timeout=30)
+        assert proc.returncode == 0, proc.stderr
+        assert "exo1: idle" in proc.stdout
+        proc = negdamp("command", "exo1", "adaptive", "--connect", endpoint(port), timeout=30)
+        assert proc.returncode == 0, proc.stderr
+        assert "exo1: assisting" in proc.stdout
+    # A device that is not there: a clear failure, not a hang.
+    proc = negdamp(
+        "command", "ghost", "stop", "--connect", endpoint(free_port()), "--timeout", "1", timeout=30
+    )
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
