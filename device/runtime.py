@@ -65,7 +65,6 @@ class Counters:
     accepted: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     batches: int = 0
-    status: int = 0
     events: int = 0
 
     def reject(self, reason: Reason) -> None:
@@ -106,13 +105,13 @@ class DeviceCore:
         self.stop_at: float | None = None
         self.counters = Counters()
         self.tick = 0
-        self._with_truth = backend.metadata().simulated
+        self.info = backend.metadata()
+        self._with_truth = self.info.simulated
         self._batch = _Batch(0, self._with_truth)
         self._status_every = max(1, round(cfg.controller.loop_hz / cfg.status_hz))
         self._event_seq = 0
         self._status_seq = 0
         self._batch_seq = 0
-        self.info = backend.metadata()
         self.work_us: list[float] = []
         self._state_code = int(self.state)
         self._beta_step = cfg.beta_slew_per_s * self.dt

@@ -17,7 +17,7 @@ import msgspec
 from ground_station.cli_record import session_metadata
 from ground_station.output import write_json
 from ground_station.recorder import Recorder
-from ground_station.station import Station
+from ground_station.station import Station, print_status
 from shared.config import StationConfig, convert, load_toml
 from shared.errors import NegdampError
 from shared.transport import add_zenoh_arguments, open_session, zenoh_from_args
@@ -104,8 +104,7 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(0.0005)
             if not args.quiet and now >= next_print:
                 next_print = now + every
-                for tr in station.tracks.values():
-                    print(station.status_line(tr), file=sys.stderr, flush=True)
+                print_status(station)
         station.poll()
     finally:
         summary = station.summary()

@@ -22,8 +22,6 @@ from ground_station.recorder import kind_of
 from shared import protocol
 from shared.errors import NegdampError
 
-F64 = np.ndarray
-
 
 @dataclass
 class Recorded:

@@ -14,7 +14,7 @@ import numpy as np
 from device.sim.gait import TERRAIN_CODES
 from ground_station import analysis, offline, plots
 from ground_station.recording import DeviceRecording
-from shared.config import TERRAIN_TAGS, Terrain
+from shared.config import Terrain
 
 FS = 500.0
 
@@ -53,20 +53,14 @@ def analyze_device(rec: DeviceRecording, mass_kg: float, out: Path) -> DeviceRep
     beta = a["beta"]
     terrain = a["terrain"] if rec.has_truth else np.full(t.size, TERRAIN_CODES.index(Terrain.LEVEL))
     _, summaries = offline.terrain_figures(t, q, tau, beta, terrain, FS)
+    bouts_by_terrain: dict[str, list[analysis.Slice]] = {}
+    for code, sl in analysis.terrain_bouts(terrain, FS):
+        bouts_by_terrain.setdefault(TERRAIN_CODES[code].value, []).append(sl)
     rows, profiles = [], {}
     for s in summaries:
-        mask = np.zeros(t.size, dtype=bool)
-        for code, sl in analysis.terrain_bouts(terrain, FS):
-            if TERRAIN_CODES[code].value == s.terrain:
-                mask[sl.start : sl.stop] = True
         # The longest bout of this terrain gives the gait-cycle metrics (cycles must not span
         # two bouts).
-        bouts = [
-            sl
-            for code, sl in analysis.terrain_bouts(terrain, FS)
-            if TERRAIN_CODES[code].value == s.terrain
-        ]
-        longest = max(bouts, key=lambda sl: sl.stop - sl.start)
+        longest = max(bouts_by_terrain[s.terrain], key=lambda sl: sl.stop - sl.start)
         seg = slice(longest.start, longest.stop)
         try:
             bout = analysis.analyze_bout(t[seg], q[seg], mass_kg, tau[seg])
@@ -187,7 +181,3 @@ def _fmt(v: object) -> str:
     if isinstance(v, float):
         return f"{v:.2f}"
     return "—" if v is None else html.escape(str(v))
-
-
-def terrain_tag(code: int) -> str:
-    return TERRAIN_TAGS[TERRAIN_CODES[code]]

@@ -153,7 +153,6 @@ class Station:
             out_dir.mkdir(parents=True, exist_ok=True)
             self._windows_file = (out_dir / "windows.jsonl").open("ab")
             self._events_file = (out_dir / "events.jsonl").open("ab")
-        self.events: list[protocol.Event] = []
 
     # --- devices ---------------------------------------------------------------------------
 
@@ -409,7 +408,6 @@ class Station:
         except Rejected as exc:
             self._reject(exc.reason)
             return
-        self.events.append(ev)
         log.info("%s %s: %s", ev.device_id, ev.code, ev.message)
         if self._events_file is not None:
             self._events_file.write(sample.payload.to_bytes() + b"\n")
