@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint format typecheck pytest bench bench-deps lock clean
+.PHONY: install demo test lint format typecheck pytest bench bench-deps screenshot screenshot-deps lock clean
 
 install: $(STAMP)
 
@@ -43,6 +43,18 @@ bench-deps:
 
 bench: install bench-deps
 	$(BIN)/negdamp bench
+
+# Headless Chromium renders the Rerun web viewer for `negdamp screenshot` (Debian's package).
+screenshot-deps:
+	@command -v chromium >/dev/null 2>&1 || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium)
+
+# docs/img/rerun_demo.png: a demo session in the viewer's default blueprint, 66 s in (during
+# the stair descent), replayed from the demo's MCAP recording into Rerun.
+screenshot: install screenshot-deps
+	$(BIN)/negdamp demo --out runs/screenshot
+	$(BIN)/negdamp replay runs/screenshot/ground/recording.mcap --to rerun --end 66 \
+		--rerun save runs/screenshot/at66s.rrd
+	$(BIN)/negdamp screenshot runs/screenshot/at66s.rrd -o docs/img/rerun_demo.png --wait 30
 
 # Regenerate the pinned lock file from pyproject.toml (needs network access to the package index).
 lock: install

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ground_station import offline
+from ground_station import live, offline
 from ground_station.output import run_dir, table, write_json
 from ground_station.recording import load
 from ground_station.report import analyze_device, write_html
@@ -40,15 +40,21 @@ def free_port() -> int:
         return port
 
 
-def wait_listening(host: str, port: int, timeout_s: float, proc: subprocess.Popen[bytes]) -> None:
+def wait_listening(
+    host: str,
+    port: int,
+    timeout_s: float,
+    proc: subprocess.Popen[bytes],
+    what: str = "the ground station",
+) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise NegdampError(f"the ground station exited early (code {proc.returncode})")
+            raise NegdampError(f"{what} exited early (code {proc.returncode})")
         with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
             return
         time.sleep(0.05)
-    raise NegdampError(f"the ground station did not listen on {host}:{port} within {timeout_s} s")
+    raise NegdampError(f"{what} did not listen on {host}:{port} within {timeout_s} s")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,6 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="output folder (default runs/demo-<timestamp>)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
+    live.add_arguments(parser, headless_default="save OUT/session.rrd")
 
 
 def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
@@ -89,6 +96,20 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < duration <= course.duration_s:
         raise NegdampError(f"--duration must be in (0, {course.duration_s:g}] s, got {duration}")
     out = run_dir(args.out, "demo")
+    view = live.options_from_args(args, live.Options(live.Mode.SAVE, path=out / "session.rrd"))
+    view_args = ["--rerun", view.mode.value]
+    if view.path is not None:
+        view_args.append(str(view.path))
+    view_args += [
+        "--rerun-port",
+        str(view.grpc_port),
+        "--rerun-web-port",
+        str(view.web_port),
+        "--rerun-memory",
+        view.memory_limit,
+        "--rerun-window",
+        str(view.window_s),
+    ]
     endpoint = args.endpoint or f"tcp/127.0.0.1:{free_port()}"
     proto, _, addr = endpoint.partition("/")
     host, _, port = addr.rpartition(":")
@@ -111,12 +132,15 @@ def run(args: argparse.Namespace) -> int:
             str(out / "studies"),
             "--summary",
             str(out / "ground" / "summary.json"),
+            *view_args,
         ],
         out / "ground.log",
     )
     device: subprocess.Popen[bytes] | None = None
     try:
         wait_listening(host, int(port), 20.0, ground)
+        if view.mode is live.Mode.SERVE:
+            print(f"Rerun web viewer: {live.web_url(view)}", flush=True)
         dev_args = [
             "device",
             "--connect",
@@ -152,6 +176,9 @@ def run(args: argparse.Namespace) -> int:
         write_html(reports, rec, out / "analysis" / "report.html")
         summary["report"] = str(out / "analysis" / "report.html")
         print(f"\nrecording {rec}; report {summary['report']}")
+    if view.mode is live.Mode.SAVE and view.path is not None and view.path.exists():
+        summary["rerun"] = str(view.path)
+        print(f"Rerun recording {view.path}: open it with  rerun {view.path}")
     write_json(out / "summary.json", summary)
     write_json(args.json, summary)
     return 0

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import msgspec
 
+from ground_station import live
 from ground_station.cli_record import session_metadata
 from ground_station.output import write_json
 from ground_station.recorder import Recorder
@@ -46,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="command nothing: score the windows of the β commands seen on the "
         "wire (e.g. a replay)",
     )
+    live.add_arguments(parser, headless_default="save OUT/session.rrd with --out, else off")
     add_zenoh_arguments(parser)
 
 
@@ -57,6 +59,10 @@ def load_config(args: argparse.Namespace) -> StationConfig:
             data[key] = getattr(args, arg)
     data["zenoh"] = msgspec.to_builtins(zenoh_from_args(cfg.zenoh, args))
     return convert(data, StationConfig, source="command line")
+
+
+def _print_url(url: str) -> None:
+    print(f"negdamp ground: Rerun web viewer at {url}", file=sys.stderr, flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,6 +79,12 @@ def run(args: argparse.Namespace) -> int:
         study_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise NegdampError(f"cannot create study folder {study_dir}: {exc.strerror}") from None
+    headless = (
+        live.Options(live.Mode.SAVE, path=out / "session.rrd")
+        if out
+        else live.Options(live.Mode.OFF)
+    )
+    view_opts = live.options_from_args(args, headless)
     session = open_session(cfg.zenoh)
     record = None if args.no_record else (args.record or (out / "recording.mcap" if out else None))
     recorder = (
@@ -80,7 +92,18 @@ def run(args: argparse.Namespace) -> int:
         if record
         else None
     )
-    station = Station(cfg, session, study_dir=study_dir, out_dir=out, observe=args.observe)
+    viewer = None
+    try:
+        if view_opts.mode is not live.Mode.OFF:
+            viewer = live.LiveView(view_opts, on_url=_print_url)
+    except BaseException:
+        if recorder is not None:
+            recorder.close()
+        session.close()
+        raise
+    station = Station(
+        cfg, session, study_dir=study_dir, out_dir=out, observe=args.observe, viewer=viewer
+    )
     where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or "default endpoints"
     print(
         f"negdamp ground {cfg.station_id}: tuning {cfg.devices!r} for user {cfg.user_id}, "
@@ -110,6 +133,14 @@ def run(args: argparse.Namespace) -> int:
         summary = station.summary()
         station.save_telemetry()
         station.close()
+        if viewer is not None:
+            stats = viewer.close()
+            summary["rerun"] = {
+                "mode": view_opts.mode.value,
+                "path": str(view_opts.path) if view_opts.path else None,
+                "url": viewer.url,
+                **msgspec.to_builtins(stats),
+            }
         if recorder is not None:
             recorder.close()
             summary["recording"] = {
@@ -123,6 +154,12 @@ def run(args: argparse.Namespace) -> int:
         write_json(path, summary)
     if out is not None:
         (out / "station_summary.json").write_text(json.dumps(summary, indent=2))
+    if view_opts.mode is live.Mode.SAVE:
+        print(
+            f"negdamp ground: Rerun recording {view_opts.path} (open it with: rerun "
+            f"{view_opts.path})",
+            file=sys.stderr,
+        )
     for dev, d in summary["devices"].items():
         print(
             f"negdamp ground: {dev}: {d['samples_received']} samples, {d['gaps']} gaps, "

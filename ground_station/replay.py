@@ -14,8 +14,13 @@ import zenoh
 
 from device.controller import Measurement, Mode, Params, State, step
 from ground_station import metrics
+from ground_station.live import LiveView
+from ground_station.recorder import _KINDS as CODECS
+from ground_station.recorder import kind_of
 from ground_station.recording import iter_messages
+from shared import protocol
 from shared.config import ControllerConfig
+from shared.errors import NegdampError
 from shared.protocol import DeviceState
 
 
@@ -145,3 +150,53 @@ def to_zenoh(
         for pub in pubs.values():
             pub.undeclare()
     return sent
+
+
+def to_rerun(
+    path: Path,
+    view: LiveView,
+    *,
+    speed: float = 0.0,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+) -> int:
+    """Show a recording in Rerun exactly as the station showed it live: the same entities and
+    blueprint (``ground_station.live``). ``speed`` 0 logs it all at once (saving an .rrd); 1 paces
+    it as recorded, for watching. Returns the number of messages shown."""
+    shown = 0
+    t0_log: int | None = None
+    t0_wall = clock()
+    for m in iter_messages(path):
+        if t0_log is None:
+            t0_log = m.log_time_ns
+        rel = (m.log_time_ns - t0_log) * 1e-9
+        if start_s is not None and rel < start_s:
+            continue
+        if end_s is not None and rel > end_s:
+            break
+        kind = kind_of(m.topic)
+        if kind is None:
+            continue
+        try:
+            msg = CODECS[kind].decode(m.data)
+        except protocol.Rejected as exc:
+            raise NegdampError(f"{path}: message on {m.topic!r} does not decode: {exc}") from None
+        if speed > 0:
+            wait = t0_wall + (rel - (start_s or 0.0)) / speed - clock()
+            if wait > 0:
+                sleep(wait)
+        dev = m.topic.split("/")[1]
+        if isinstance(msg, protocol.TelemetryBatch):
+            view.telemetry(msg)
+        elif isinstance(msg, protocol.Status):
+            view.status(msg)
+        elif isinstance(msg, protocol.Event):
+            view.event(msg)
+        elif isinstance(msg, protocol.TunerWindow):
+            view.window(msg)
+        elif isinstance(msg, protocol.BetaCommand | protocol.ModeCommand):
+            view.command(dev, msg)
+        shown += 1
+    return shown

@@ -28,6 +28,7 @@ import numpy as np
 import zenoh
 
 from ground_station import features
+from ground_station.live import LiveView
 from ground_station.tuner import Tuner
 from shared import keys, protocol
 from shared.config import StationConfig
@@ -116,6 +117,7 @@ class Station:
         clock: Callable[[], float] = time.monotonic,
         keep_telemetry: bool = True,
         observe: bool = False,
+        viewer: LiveView | None = None,
     ) -> None:
         self.cfg = cfg
         self.session = session
@@ -124,6 +126,8 @@ class Station:
         self.clock = clock
         self.keep = keep_telemetry
         self.observe = observe
+        self.viewer = viewer
+        """Rerun: handed every accepted message; it only enqueues (ground_station.live)."""
         """Observe only: follow the β commands seen on the wire (a replay, another station) and
         score the windows they lead to, exactly as a tuning station would, commanding nothing."""
         self.epoch = int(time.time() * 1000)  # ordering across restarts only (DESIGN §6)
@@ -267,6 +271,8 @@ class Station:
         payload = protocol.TUNER_WINDOW.encode(rec)
         if not self.observe:
             self._pubs[tr.device_id + "/tuner"].put(payload)
+        if self.viewer is not None:
+            self.viewer.window(rec)
         if self._windows_file is not None:
             self._windows_file.write(payload + b"\n")
             self._windows_file.flush()
@@ -304,6 +310,8 @@ class Station:
         tr.batches += 1
         tr.samples += len(b)
         tr.latencies_s.append(now - b.t_mono_s)
+        if self.viewer is not None:
+            self.viewer.telemetry(b)
         if self.keep:
             self._store(tr, b)
         self._advance_window(tr, b, now, bool(gap))
@@ -401,6 +409,8 @@ class Station:
             self._reject(exc.reason)
             return
         self._track(dev).last_status = st
+        if self.viewer is not None:
+            self.viewer.status(st)
 
     def on_event(self, sample: zenoh.Sample) -> None:
         try:
@@ -409,6 +419,8 @@ class Station:
             self._reject(exc.reason)
             return
         log.info("%s %s: %s", ev.device_id, ev.code, ev.message)
+        if self.viewer is not None:
+            self.viewer.event(ev)
         if self._events_file is not None:
             self._events_file.write(sample.payload.to_bytes() + b"\n")
             self._events_file.flush()
@@ -422,6 +434,13 @@ class Station:
             tr.alive, tr.lost_at = True, None
         else:
             tr.alive, tr.lost_at = False, self.clock()
+        if self.viewer is not None:
+            self.viewer.note(
+                dev,
+                "info" if tr.alive else "warn",
+                "device alive" if tr.alive else "device lost (liveliness)",
+            )
+        if not tr.alive:
             w = tr.window
             if w is not None and w.phase != "wait":
                 # The open window can never complete: fail it now (the next trial waits).

@@ -24,12 +24,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "command": ("shared.command", "send a device a mode command: stop, transparent, …"),
     "record": ("ground_station.cli_record", "record negdamp/** to a crash-safe MCAP file"),
     "recover": ("ground_station.cli_recover", "turn a truncated recording into a valid one"),
-    "replay": ("ground_station.cli_replay", "replay a recording: to Zenoh, or re-run it offline"),
+    "replay": ("ground_station.cli_replay", "replay a recording: to Zenoh or Rerun, or re-run it"),
     "analyze": ("ground_station.cli_analyze", "the paper's metrics and a report for a recording"),
     "sim": ("ground_station.cli_sim", "offline simulation: treadmill protocol, course, β sweep"),
     "config": ("ground_station.cli_config", "show the default configuration or check a file"),
     "demo": ("ground_station.cli_demo", "the main job: run the multi-terrain demo"),
     "bench": ("ground_station.bench", "run the benchmarks and print a table"),
+    "screenshot": ("ground_station.cli_screenshot", "a PNG of a Rerun recording, headless"),
 }
 
 

@@ -17,6 +17,7 @@ from shared.config import ZenohConfig
 from shared.protocol import DeviceFlag
 from shared.transport import open_session
 from tests.conftest import negdamp
+from tests.rerun_checks import check_session_rrd
 from tests.system import (
     Observer,
     Proc,
@@ -40,6 +41,9 @@ def test_demo_tunes_over_zenoh_for_30_s(tmp_path: Path) -> None:
         str(tmp_path / "d"),
         "--json",
         str(tmp_path / "s.json"),
+        "--rerun",
+        "save",
+        str(tmp_path / "d" / "live.rrd"),
         timeout=180,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -154,6 +158,12 @@ def test_demo_tunes_over_zenoh_for_30_s(tmp_path: Path) -> None:
         assert math.isfinite(w["objective"])
         # 1000 samples, 2 ms apart on the device clock (±lateness of the first and last tick).
         assert 1.98 <= w["t_end_s"] - w["t_start_s"] <= 2.1
+    # The Rerun recording made live: every stream, one row per sample, the blueprint.
+    check_session_rrd(tmp_path / "d" / "live.rrd", rec, tuned)
+    # Replayed from the MCAP recording into Rerun: the same view, row for row.
+    proc = negdamp("replay", str(rec), "--to", "rerun", "--rerun", "save", str(tmp_path / "r.rrd"))
+    assert proc.returncode == 0, proc.stderr
+    check_session_rrd(tmp_path / "r.rrd", rec, tuned)
 
 
 def _device(procs: list[Proc], tmp: Path, listen: int, duration: float, *extra: str) -> Proc:

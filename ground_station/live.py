@@ -1,0 +1,726 @@
+"""Live monitoring in Rerun (DESIGN §1): every telemetry stream, the tuner's windows, device status
+and events, with a default blueprint.
+
+The station hands decoded messages to :class:`LiveView` and goes on: ``telemetry()``, ``status()``,
+``event()`` and ``window()`` only put onto a bounded queue (never blocking; when full the message
+is dropped *for display*, counted). A thread of its own drains the queue and, every ``flush_s``,
+sends each device's accumulated samples with one ``send_columns`` call per entity — never one log
+call per 500 Hz sample. When the thread falls behind (the queue more than half full) it decimates
+the 500 Hz streams for display, counted as well. Tuning and recording never wait on Rerun.
+
+Entities, per device ``D`` (``device/<id>``), on the timelines ``device_time`` (the device's own
+clock, seconds since its loop started) and ``tick`` (its tick index):
+
+=========================  ==================================================================
+``D/angle``                hip angle q, left / right (rad)
+``D/velocity``             q̇ raw left / right, filtered (4 Hz, paper §II-A) left / right (rad/s)
+``D/torque``               commanded and applied Γ, left / right (N·m; Γ = β·R·q̇, eq. 1)
+``D/power``                exoskeleton power Γ_applied · q̇_raw, left / right (W)
+``D/beta``                 β applied at each tick
+``D/stance``               stance leg (0 left, 1 right) — paper §II-A sign rule
+``D/terrain``              simulator ground truth terrain code (simulated devices only)
+``D/tuner/objective/<T>``  per 2 s window: f = ROM − w·jerk (paper §II-B), by terrain T
+``D/tuner/beta/<T>``       per window: the trial's β, by terrain T
+``D/tuner/rom``            per window ROM (rad)
+``D/tuner/jerk``           per window jerk (rad/s³)
+``D/status/*``             loop rate (Hz), late ticks, dropped batches (queue drops), state code
+``D/log``                  device events, state changes, failed windows (text log)
+=========================  ==================================================================
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import enum
+import logging
+import os
+import queue
+import socket
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote
+
+import numpy as np
+
+from shared import protocol
+from shared.config import Terrain
+from shared.errors import NegdampError
+
+log = logging.getLogger("negdamp.rerun")
+
+APP_ID = "negdamp"
+TERRAINS = tuple(Terrain)
+"""Terrain codes on the wire index :class:`Terrain` in declaration order."""
+TERRAIN_COLORS: dict[str, tuple[int, int, int]] = {
+    "standing": (150, 150, 150),
+    "level": (52, 152, 219),
+    "turn": (155, 89, 182),
+    "stair_ascent": (231, 76, 60),
+    "stair_descent": (46, 204, 113),
+    "unknown": (241, 196, 15),
+}
+LEFT_RIGHT = ((230, 126, 34), (41, 128, 185))
+STATE_NAMES = {s.value: s.name.lower() for s in protocol.DeviceState}
+
+
+class Mode(enum.StrEnum):
+    SPAWN = "spawn"
+    """The native viewer (needs a display)."""
+    SERVE = "serve"
+    """A gRPC server plus the web viewer, on this machine's ports."""
+    SAVE = "save"
+    """Write an .rrd file."""
+    OFF = "off"
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    mode: Mode
+    path: Path | None = None
+    """The .rrd file (save)."""
+    grpc_port: int = 9876
+    web_port: int = 9090
+    memory_limit: str = "1GiB"
+    """Cap on the viewer's (spawn) or the gRPC server's (serve) memory: old data is dropped."""
+    window_s: float = 10.0
+    """Width of the scrolling live panels."""
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def add_arguments(parser: Any, headless_default: str) -> None:
+    """``--rerun MODE [FILE]`` and its port / memory options."""
+    parser.add_argument(
+        "--rerun",
+        nargs="+",
+        metavar="MODE",
+        help="Rerun viewer: spawn | serve | save FILE.rrd | off "
+        f"(default: spawn with a display, otherwise {headless_default})",
+    )
+    parser.add_argument("--rerun-port", type=int, default=9876, help="gRPC port (serve; 9876)")
+    parser.add_argument("--rerun-web-port", type=int, default=9090, help="web port (serve; 9090)")
+    parser.add_argument(
+        "--rerun-memory", default="1GiB", help="viewer / server memory limit (default 1GiB)"
+    )
+    parser.add_argument(
+        "--rerun-window", type=float, default=10.0, help="seconds shown in the live panels (10)"
+    )
+
+
+def options_from_args(args: Any, headless: Options) -> Options:
+    """Parse ``--rerun``; ``headless`` is used when it is absent and there is no display."""
+    words: list[str] | None = args.rerun
+    common = {
+        "grpc_port": args.rerun_port,
+        "web_port": args.rerun_web_port,
+        "memory_limit": args.rerun_memory,
+        "window_s": args.rerun_window,
+    }
+    for name, flag in (("grpc_port", "--rerun-port"), ("web_port", "--rerun-web-port")):
+        if not 0 < common[name] < 65536:
+            raise NegdampError(f"{flag} must be a port 1–65535, got {common[name]}")
+    if not args.rerun_window > 0:
+        raise NegdampError(f"--rerun-window must be positive, got {args.rerun_window}")
+    if not words:
+        if has_display():
+            return Options(Mode.SPAWN, **common)
+        return dataclasses.replace(headless, **common)
+    try:
+        mode = Mode(words[0])
+    except ValueError:
+        raise NegdampError(
+            f"--rerun: unknown mode {words[0]!r} (choose spawn, serve, save FILE.rrd or off)"
+        ) from None
+    if mode is Mode.SAVE:
+        if len(words) != 2 or not words[1].endswith(".rrd"):
+            raise NegdampError("--rerun save needs one file name ending in .rrd")
+        return Options(mode, path=Path(words[1]), **common)
+    if len(words) != 1:
+        raise NegdampError(f"--rerun {mode}: takes no further argument, got {words[1:]}")
+    return Options(mode, **common)
+
+
+def web_url(o: Options, grpc_url: str | None = None) -> str:
+    """The page that opens the web viewer on the stream."""
+    grpc = grpc_url or f"rerun+http://127.0.0.1:{o.grpc_port}/proxy"
+    return f"http://127.0.0.1:{o.web_port}/?url={quote(grpc, safe='')}"
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))  # a listener on 0.0.0.0 (Rerun) also blocks this
+        except OSError:
+            return False
+    return True
+
+
+def blueprint(device_ids: Sequence[str], window_s: float = 10.0) -> Any:
+    """The default layout: per device, live panels scrolling over the last ``window_s`` on the
+    left; the whole session's tuner, status and log on the right. One tab per device."""
+    import rerun.blueprint as rrb  # noqa: PLC0415
+
+    live = rrb.VisibleTimeRange(
+        "device_time",
+        start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s),
+        end=rrb.TimeRangeBoundary.cursor_relative(),
+    )
+    everything = rrb.VisibleTimeRange(
+        "device_time", start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()
+    )
+
+    whole_axis = rrb.TimeRange(
+        start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()
+    )
+
+    def series(path: str, name: str, *, whole: bool = False, contents: Any = None) -> Any:
+        return rrb.TimeSeriesView(
+            origin=path,
+            contents=contents if contents is not None else "$origin/**",
+            name=name,
+            time_ranges=everything if whole else live,
+            # The whole session: the x axis spans all of it (not the default trailing window).
+            axis_x=rrb.TimeAxis(view_range=whole_axis) if whole else None,
+            plot_legend=rrb.PlotLegend(visible=True),
+        )
+
+    tabs = []
+    for dev in device_ids:
+        d = f"device/{dev}"
+        left = rrb.Vertical(
+            series(f"{d}/angle", "hip angle (rad)"),
+            series(f"{d}/velocity", "velocity raw / 4 Hz filtered (rad/s)"),
+            series(f"{d}/torque", "torque commanded / applied (N·m)"),
+            series(f"{d}/power", "exoskeleton power (W)"),
+            series(
+                d,
+                "β applied, stance leg, terrain",
+                contents=[f"{d}/beta", f"{d}/stance", f"{d}/terrain"],
+            ),
+            name="live",
+        )
+        right = rrb.Vertical(
+            series(f"{d}/tuner/objective", "objective f per window, by terrain", whole=True),
+            series(f"{d}/tuner/beta", "trial β per window, by terrain", whole=True),
+            rrb.Horizontal(
+                series(f"{d}/tuner/rom", "ROM per window (rad)", whole=True),
+                series(f"{d}/tuner/jerk", "jerk per window (rad/s³)", whole=True),
+            ),
+            rrb.Horizontal(
+                series(f"{d}/status/rate_hz", "loop rate (Hz)", whole=True),
+                series(
+                    f"{d}/status",
+                    "late ticks, drops",
+                    whole=True,
+                    contents=[f"{d}/status/late_ticks", f"{d}/status/dropped_batches"],
+                ),
+                series(f"{d}/status/state", "state code", whole=True),
+            ),
+            rrb.TextLogView(origin=f"{d}/log", name="events"),
+            row_shares=[2, 2, 1.5, 1.5, 2.5],
+            name="session",
+        )
+        tabs.append(rrb.Horizontal(left, right, column_shares=[3, 2], name=dev))
+    root = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs)
+    return rrb.Blueprint(
+        root,
+        rrb.TimePanel(timeline="device_time", state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        collapse_panels=False,
+    )
+
+
+# Per 500 Hz entity: (path, series names, how to build its (n, k) columns from the batch arrays).
+_SERIES: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
+    ("angle", ("left", "right"), ("q_left", "q_right")),
+    (
+        "velocity",
+        ("raw left", "raw right", "filtered left", "filtered right"),
+        ("dq_raw_left", "dq_raw_right", "dq_filt_left", "dq_filt_right"),
+    ),
+    (
+        "torque",
+        ("commanded left", "commanded right", "applied left", "applied right"),
+        ("tau_cmd_left", "tau_cmd_right", "tau_applied_left", "tau_applied_right"),
+    ),
+    ("beta", ("β applied",), ("beta",)),
+    ("stance", ("stance leg (0 left, 1 right)",), ("stance",)),
+)
+SERIES_COLORS = {
+    "angle": LEFT_RIGHT,
+    "velocity": ((240, 178, 122), (133, 193, 233), LEFT_RIGHT[0], LEFT_RIGHT[1]),
+    "torque": ((240, 178, 122), (133, 193, 233), LEFT_RIGHT[0], LEFT_RIGHT[1]),
+    "power": LEFT_RIGHT,
+    "beta": ((39, 174, 96),),
+    "stance": ((127, 140, 141),),
+    "terrain": ((142, 68, 173),),
+}
+
+
+@dataclasses.dataclass
+class _Device:
+    pending: list[protocol.TelemetryBatch] = dataclasses.field(default_factory=list)
+    clock_offset: float | None = None
+    """Device monotonic time − device time, from its latest telemetry (status/events carry the
+    monotonic time only)."""
+    last_t_s: float = 0.0
+    styled: bool = False
+
+
+@dataclasses.dataclass
+class Stats:
+    samples_logged: int = 0
+    samples_dropped: int = 0
+    """Queue full: never shown (tuning and recording had them)."""
+    samples_decimated: int = 0
+    """Behind: shown one in ``decimate``."""
+    messages_dropped: int = 0
+    flushes: int = 0
+    send_calls: int = 0
+    cpu_s: float = 0.0
+    """CPU time of the Rerun thread."""
+
+
+class LiveView:
+    """Rerun logging off the telemetry path. ``blocking=True`` (replays) waits instead of
+    dropping."""
+
+    def __init__(
+        self,
+        opts: Options,
+        *,
+        recording_id: str | None = None,
+        flush_s: float = 0.25,
+        max_queue: int = 4000,
+        decimate: int = 10,
+        blocking: bool = False,
+        clock: Callable[[], float] = time.monotonic,
+        on_url: Callable[[str], None] | None = None,
+        autostart: bool = True,
+    ) -> None:
+        import rerun as rr  # noqa: PLC0415 (the ground station's extra; heavy)
+
+        if opts.mode is Mode.OFF:
+            raise ValueError("no LiveView when Rerun is off")
+        self.opts = opts
+        self.rr = rr
+        self.flush_s = flush_s
+        self.decimate = decimate
+        self.blocking = blocking
+        self.clock = clock
+        self.stats = Stats()
+        self.url: str | None = None
+        self.devices: dict[str, _Device] = {}
+        self._blueprint_for: tuple[str, ...] = ()
+        self._styled_paths: set[str] = set()
+        self._q: queue.Queue[tuple[str, Any] | None] = queue.Queue(max_queue)
+        self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id or str(uuid.uuid4()))
+        self._open_sink(on_url)
+        self._thread = threading.Thread(target=self._run, name="rerun", daemon=True)
+        if autostart:
+            self.start()
+
+    def start(self) -> None:
+        """Start the logging thread (``autostart=False``: tests fill the queue first)."""
+        self._thread.start()
+
+    def _open_sink(self, on_url: Callable[[str], None] | None) -> None:
+        o, rr = self.opts, self.rr
+        if o.mode is Mode.SAVE:
+            assert o.path is not None
+            try:
+                o.path.parent.mkdir(parents=True, exist_ok=True)
+                o.path.touch()
+            except OSError as exc:
+                raise NegdampError(f"cannot write {o.path}: {exc.strerror}") from None
+            self.rec.save(o.path)
+        elif o.mode is Mode.SPAWN:
+            # The viewer of the pinned rerun-sdk sits beside this interpreter (the venv's bin),
+            # which need not be on PATH.
+            here = str(Path(sys.executable).parent)
+            if here not in os.environ.get("PATH", "").split(os.pathsep):
+                os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
+            try:
+                self.rec.spawn(port=o.grpc_port, memory_limit=o.memory_limit)
+            except Exception as exc:  # the viewer binary's own failure, as text
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise NegdampError(f"cannot spawn the Rerun viewer: {first}") from None
+            if _port_free(o.grpc_port):  # nobody listens: the viewer exited (no display, no GPU)
+                raise NegdampError(
+                    "the Rerun viewer did not start (it needs a display): use --rerun serve "
+                    "or --rerun save FILE.rrd"
+                )
+        elif o.mode is Mode.SERVE:
+            for port, what in ((o.grpc_port, "--rerun-port"), (o.web_port, "--rerun-web-port")):
+                if not _port_free(port):
+                    raise NegdampError(f"{what} {port} is in use: choose another port")
+            grpc = self.rec.serve_grpc(grpc_port=o.grpc_port, server_memory_limit=o.memory_limit)
+            try:
+                rr.serve_web_viewer(web_port=o.web_port, open_browser=False, connect_to=grpc)
+            except RuntimeError as exc:
+                raise NegdampError(f"cannot serve the Rerun web viewer: {exc}") from None
+            self.url = web_url(o, grpc)
+            self.grpc_url = grpc
+            if on_url is not None:
+                on_url(self.url)
+
+    # --- the station's side: enqueue and go on ----------------------------------------------
+
+    def _put(self, kind: str, msg: Any, samples: int = 0) -> None:
+        try:
+            if self.blocking:
+                self._q.put((kind, msg))
+            else:
+                self._q.put_nowait((kind, msg))
+        except queue.Full:
+            self.stats.samples_dropped += samples
+            self.stats.messages_dropped += 1
+
+    def telemetry(self, b: protocol.TelemetryBatch) -> None:
+        self._put("telemetry", b, len(b))
+
+    def status(self, st: protocol.Status) -> None:
+        self._put("status", st)
+
+    def event(self, ev: protocol.Event) -> None:
+        self._put("event", ev)
+
+    def window(self, w: protocol.TunerWindow) -> None:
+        self._put("window", w)
+
+    def command(self, device_id: str, cmd: protocol.BetaCommand | protocol.ModeCommand) -> None:
+        """A command seen on the wire (replays): a line in the device's log."""
+        if isinstance(cmd, protocol.BetaCommand):
+            text = f"β command {cmd.beta:.3f} (trial {cmd.trial}, seq {cmd.seq})"
+        else:
+            text = f"mode command {cmd.mode.value} (seq {cmd.seq})"
+        self._put("note", (device_id, "info", text))
+
+    def note(self, device_id: str, level: str, text: str) -> None:
+        """A line in the device's log (e.g. liveliness changes seen by the station)."""
+        self._put("note", (device_id, level, text))
+
+    def queued(self) -> int:
+        return self._q.qsize()
+
+    def close(self) -> Stats:
+        """Log what is queued, flush and end the stream (the .rrd gets its footer)."""
+        self._q.put(None)
+        self._thread.join(60.0)
+        with contextlib.suppress(Exception):
+            self.rec.flush()
+        if self.opts.mode is not Mode.SERVE:
+            with contextlib.suppress(Exception):
+                self.rec.disconnect()
+        return self.stats
+
+    # --- the Rerun thread ----------------------------------------------------------------------
+
+    def process_now(self, kind: str, msg: Any) -> None:
+        """Log one message on the caller's thread (a view built with ``autostart=False``;
+        benchmarks), as the thread would: ``kind`` is telemetry, status, event or window."""
+        self._handle(kind, msg)
+
+    def flush_now(self) -> None:
+        self._flush_all()
+
+    def _run(self) -> None:
+        next_flush = self.clock() + self.flush_s
+        while True:
+            timeout = max(0.0, next_flush - self.clock())
+            try:
+                item = self._q.get(timeout=timeout)
+            except queue.Empty:
+                item = ()  # type: ignore[assignment]
+            if item is None:
+                break
+            if item:
+                try:
+                    self._handle(*item)
+                except Exception:  # a bad message must never end the view
+                    log.exception("rerun: could not log %s", item[0])
+            if self.clock() >= next_flush:
+                self._flush_all()
+                next_flush = self.clock() + self.flush_s
+        while True:  # whatever arrived before close()
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                break
+            if item:
+                self._handle(*item)
+        self._flush_all()
+
+    def _device(self, device_id: str) -> _Device:
+        d = self.devices.get(device_id)
+        if d is None:
+            d = self.devices[device_id] = _Device()
+            ids = tuple(sorted(self.devices))
+            if ids != self._blueprint_for:
+                self._blueprint_for = ids
+                self.rec.send_blueprint(blueprint(ids, self.opts.window_s), make_default=True)
+        return d
+
+    def _handle(self, kind: str, msg: Any) -> None:
+        t0 = time.thread_time()
+        if kind == "telemetry":
+            d = self._device(msg.device_id)
+            d.pending.append(msg)
+            d.clock_offset = msg.t_mono_s - msg.t_s[-1]
+            d.last_t_s = msg.t_s[-1]
+        elif kind == "status":
+            self._log_status(msg)
+        elif kind == "event":
+            self._text(msg.device_id, msg.t_mono_s, msg.level, f"{msg.code}: {msg.message}")
+        elif kind == "window":
+            self._log_window(msg)
+        elif kind == "note":
+            dev, level, text = msg
+            self._text(dev, None, level, text)
+        self.stats.cpu_s += time.thread_time() - t0
+
+    def _set_device_time(self, d: _Device, t_mono_s: float | None) -> bool:
+        if t_mono_s is None or d.clock_offset is None:
+            return False
+        self.rec.set_time("device_time", duration=max(0.0, t_mono_s - d.clock_offset))
+        return True
+
+    def _text(self, device_id: str, t_mono_s: float | None, level: str, text: str) -> None:
+        rr = self.rr
+        d = self._device(device_id)
+        self.rec.reset_time()
+        if not self._set_device_time(d, t_mono_s):
+            # Before the device's first telemetry (or a station's own note): at the session's
+            # start, or at the latest device time shown.
+            self.rec.set_time("device_time", duration=d.last_t_s)
+        levels = {"info": "INFO", "warn": "WARN", "error": "ERROR"}
+        self.rec.log(
+            f"device/{device_id}/log", rr.TextLog(text, level=levels.get(level, level.upper()))
+        )
+
+    def _log_status(self, st: protocol.Status) -> None:
+        rr = self.rr
+        d = self._device(st.device_id)  # state changes come as the device's own events
+        self.rec.reset_time()
+        if not self._set_device_time(d, st.t_mono_s):
+            return  # no telemetry yet: nothing to place it on the device's time axis
+        base = f"device/{st.device_id}/status"
+        code = next((k for k, v in STATE_NAMES.items() if v == st.state), -1)
+        for name, value in (
+            ("rate_hz", st.loop.rate_hz),
+            ("late_ticks", st.loop.late_ticks),
+            ("dropped_batches", st.telemetry_dropped),
+            ("state", code),
+        ):
+            self.rec.log(f"{base}/{name}", rr.Scalars(float(value)))
+
+    def _log_window(self, w: protocol.TunerWindow) -> None:
+        rr = self.rr
+        self._device(w.device_id)
+        d = f"device/{w.device_id}/tuner"
+        terrain = (
+            TERRAINS[w.terrain].value if w.terrain is not None and 0 <= w.terrain < 5 else "unknown"
+        )
+        self.rec.reset_time()
+        self.rec.set_time("device_time", duration=w.t_end_s)
+        if w.state == "scored" and w.objective is not None:
+            self._style_points(f"{d}/objective/{terrain}", terrain)
+            self.rec.log(f"{d}/objective/{terrain}", rr.Scalars(w.objective))
+        self._style_points(f"{d}/beta/{terrain}", terrain)
+        self.rec.log(f"{d}/beta/{terrain}", rr.Scalars(w.beta))
+        if w.rom_rad is not None and w.jerk_rad_s3 is not None:
+            self._style_points(f"{d}/rom", "rom")
+            self._style_points(f"{d}/jerk", "jerk")
+            self.rec.log(f"{d}/rom", rr.Scalars(w.rom_rad))
+            self.rec.log(f"{d}/jerk", rr.Scalars(w.jerk_rad_s3))
+        if w.state == "failed":
+            self._text(
+                w.device_id, None, "warn", f"window {w.window} (β {w.beta:.3f}) failed: {w.reason}"
+            )
+
+    def _style_points(self, path: str, name: str) -> None:
+        if path in self._styled_paths:
+            return
+        self._styled_paths.add(path)
+        color = TERRAIN_COLORS.get(name, (52, 73, 94) if name == "rom" else (192, 57, 43))
+        self.rec.log(
+            path,
+            self.rr.SeriesPoints(colors=[color], names=[name], marker_sizes=[4.0]),
+            static=True,
+        )
+
+    def _flush_all(self) -> None:
+        t0 = time.thread_time()
+        behind = self._q.qsize() > self._q.maxsize // 2 and not self.blocking
+        for dev, d in self.devices.items():
+            if d.pending:
+                self._flush(dev, d, behind)
+        self.stats.flushes += 1
+        self.stats.cpu_s += time.thread_time() - t0
+
+    def _flush(self, dev: str, d: _Device, behind: bool) -> None:
+        rr = self.rr
+        bs, d.pending = d.pending, []
+        n = sum(len(b) for b in bs)
+        cols: dict[str, np.ndarray] = {}
+        for _, _, fields in _SERIES:
+            for f in fields:
+                cols[f] = np.fromiter(
+                    (x for b in bs for x in getattr(b, f)), dtype=np.float64, count=n
+                )
+        t = np.fromiter((x for b in bs for x in b.t_s), dtype=np.float64, count=n)
+        tick = np.concatenate([np.arange(b.tick0, b.tick0 + len(b)) for b in bs])
+        truth = all(b.truth is not None for b in bs)
+        if truth:
+            cols["terrain"] = np.fromiter(
+                (x for b in bs for x in b.truth.terrain),  # type: ignore[union-attr]
+                dtype=np.float64,
+                count=n,
+            )
+        keep = slice(None)
+        if behind:
+            keep = slice(None, None, self.decimate)
+            self.stats.samples_decimated += n - len(range(n)[keep])
+        base = f"device/{dev}"
+        if not d.styled:
+            d.styled = True
+            for name, labels, _ in (*_SERIES, ("power", ("left", "right"), ())):
+                self.rec.log(
+                    f"{base}/{name}",
+                    rr.SeriesLines(names=list(labels), colors=list(SERIES_COLORS[name])),
+                    static=True,
+                )
+            self.rec.log(
+                f"{base}/terrain",
+                rr.SeriesLines(
+                    names=[
+                        "terrain (0 "
+                        + ", ".join(f"{i} {x.value}" for i, x in enumerate(TERRAINS))
+                        + ")"
+                    ],
+                    colors=list(SERIES_COLORS["terrain"]),
+                ),
+                static=True,
+            )
+        indexes = [
+            rr.TimeColumn("tick", sequence=tick[keep]),
+            rr.TimeColumn("device_time", duration=t[keep]),
+        ]
+        power = np.column_stack(
+            [
+                cols["tau_applied_left"] * cols["dq_raw_left"],
+                cols["tau_applied_right"] * cols["dq_raw_right"],
+            ]
+        )
+        entities: list[tuple[str, np.ndarray]] = [
+            (name, np.column_stack([cols[f] for f in fields])) for name, _, fields in _SERIES
+        ]
+        entities.append(("power", power))
+        if truth:
+            entities.append(("terrain", cols["terrain"][:, None]))
+        for name, arr in entities:
+            self.rec.send_columns(
+                f"{base}/{name}",
+                indexes=indexes,
+                columns=rr.Scalars.columns(scalars=arr[keep]),
+            )
+            self.stats.send_calls += 1
+        self.stats.samples_logged += len(range(n)[keep])
+
+
+# --- reading a recording back (tests, replay checks) ------------------------------------------
+
+
+@dataclasses.dataclass
+class Column:
+    """One entity's non-static rows, in tick (or time) order."""
+
+    tick: np.ndarray | None
+    device_time_s: np.ndarray | None
+    values: np.ndarray | None
+    """Scalars: (rows, series)."""
+    text: list[str] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class RrdContents:
+    application_id: str
+    entities: dict[str, Column]
+    views: list[tuple[str, str, str]]
+    """Blueprint views: (kind, name, origin)."""
+
+
+def read_rrd(path: Path) -> RrdContents:
+    """What an .rrd holds, per entity (``rerun.chunk.RrdReader``; rerun-sdk 0.41)."""
+    import pyarrow as pa  # type: ignore[import-untyped]  # noqa: PLC0415
+    import rerun.chunk as rc  # noqa: PLC0415
+
+    reader = rc.RrdReader(path)
+    recs = reader.recordings()
+    if not recs:
+        raise NegdampError(f"{path}: no recording in this .rrd")
+    parts: dict[str, list[Any]] = {}
+    for chunk in reader.stream(store=recs[0]).to_chunks():
+        if chunk.is_static:
+            continue
+        parts.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+    entities: dict[str, Column] = {}
+    for ent, batches in parts.items():
+        tick: list[np.ndarray] = []
+        t: list[np.ndarray] = []
+        vals: list[np.ndarray] = []
+        text: list[str] = []
+        for rb in batches:
+            names = rb.schema.names
+            if "tick" in names:
+                tick.append(rb.column("tick").cast(pa.int64()).to_numpy(zero_copy_only=False))
+            if "device_time" in names:
+                ns = rb.column("device_time").cast(pa.int64()).to_numpy(zero_copy_only=False)
+                t.append(ns / 1e9)
+            if "Scalars:scalars" in names:
+                col = rb.column("Scalars:scalars")
+                flat = col.flatten().to_numpy(zero_copy_only=False)
+                vals.append(flat.reshape(len(col), -1))
+            if "TextLog:text" in names:
+                text.extend(x[0] for x in rb.column("TextLog:text").to_pylist())
+        c = Column(
+            np.concatenate(tick) if tick else None,
+            np.concatenate(t) if t else None,
+            np.concatenate(vals) if vals else None,
+            text,
+        )
+        order = (
+            np.argsort(c.tick, kind="stable")
+            if c.tick is not None
+            else (
+                np.argsort(c.device_time_s, kind="stable") if c.device_time_s is not None else None
+            )
+        )
+        if order is not None and c.values is not None and len(order) == len(c.values):
+            c.values = c.values[order]
+            c.tick = None if c.tick is None else c.tick[order]
+            c.device_time_s = None if c.device_time_s is None else c.device_time_s[order]
+        entities[ent.lstrip("/")] = c
+    views: list[tuple[str, str, str]] = []
+    for bp in reader.blueprints():
+        for chunk in reader.stream(store=bp).to_chunks():
+            rb = chunk.to_record_batch()
+            if "ViewBlueprint:class_identifier" in rb.schema.names:
+                views.append(
+                    (
+                        rb.column("ViewBlueprint:class_identifier").to_pylist()[-1][0],
+                        rb.column("ViewBlueprint:display_name").to_pylist()[-1][0],
+                        rb.column("ViewBlueprint:space_origin").to_pylist()[-1][0],
+                    )
+                )
+    return RrdContents(recs[0].application_id, entities, views)
