@@ -38,6 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--beta", type=float, default=offline.PAPER_BETA_TREADMILL)
     p.add_argument("--minutes", type=float, default=5.0, help="walking time per trial (default 5)")
     p.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument(
+        "--calorimetry-out",
+        metavar="DIR",
+        help="also write each trial's simulated calorimetry (time, VO₂, VCO₂) as CSV here",
+    )
 
     p = sub.add_parser("course", help="the multi-terrain course (Figs. 7-8)")
     common(p)
@@ -74,6 +79,12 @@ def _treadmill(args: argparse.Namespace) -> int:
     _check_positive("--minutes", args.minutes)
     out = run_dir(args.out, "treadmill")
     subjects = offline.draw_subjects(args.subjects, args.seed)
+    cal_dir = Path(args.calorimetry_out) if args.calorimetry_out else None
+    if cal_dir is not None:
+        try:
+            cal_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise NegdampError(f"cannot create {cal_dir}: {exc.strerror}") from None
     t0 = time.perf_counter()
     with progress(2 * len(subjects), "treadmill") as bar:
         res = offline.treadmill(
@@ -83,6 +94,7 @@ def _treadmill(args: argparse.Namespace) -> int:
             seed=args.seed,
             jobs=args.jobs,
             on_done=bar.update,
+            calorimetry_dir=cal_dir,
         )
     elapsed = time.perf_counter() - t0
     subs = res.subjects

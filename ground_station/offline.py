@@ -9,6 +9,7 @@ import math
 import multiprocessing
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 from typing import TypeVar
 
 import msgspec
@@ -134,22 +135,33 @@ class TreadmillResult(msgspec.Struct, frozen=True, kw_only=True):
     sd_mc_change_pct: float
 
 
-def _treadmill_condition(args: tuple[SubjectConfig, bool, float, float, int]) -> ConditionResult:
-    subject, worn, beta, walk_s, seed = args
+def _treadmill_condition(
+    args: tuple[SubjectConfig, bool, float, float, int, str | None],
+) -> ConditionResult:
+    subject, worn, beta, walk_s, seed, calorimetry_dir = args
     course = treadmill_course(walk_s)
     log = simulate(subject, course, beta=beta, worn=worn, seed=seed)
-    return condition_metrics(log, "exo" if worn else "noexo", seed)
+    out = Path(calorimetry_dir) if calorimetry_dir else None
+    return condition_metrics(log, "exo" if worn else "noexo", seed, out)
 
 
-def condition_metrics(log: RunLog, condition: str, seed: int) -> ConditionResult:
+def condition_metrics(
+    log: RunLog, condition: str, seed: int, calorimetry_dir: Path | None = None
+) -> ConditionResult:
     """Treadmill metrics from a run: kinematics and torque from the walking part after 30 s of
-    settling, energetics from calorimetry (rest = the standing 2 min)."""
+    settling, energetics from calorimetry (rest = the standing 2 min). With
+    ``calorimetry_dir``, the simulated calorimetry is also written there as
+    ``<subject>_<condition>.csv`` (the format ``negdamp analyze --calorimetry`` reads)."""
     fs = log.fs_hz
     start = round((REST_S + 30.0) * fs)
     t = log.t_s[start:]
     torque = log.tau_applied[start:] if log.worn else None
     bout = analysis.analyze_bout(t, log.q[start:], log.subject.mass_kg, torque)
     tb, vo2, vco2 = calorimetry(log.t_s, log.truth.metabolic_w, seed=seed)
+    if calorimetry_dir is not None:
+        from ground_station import calorimetry as cal  # noqa: PLC0415
+
+        cal.write(calorimetry_dir / f"{log.subject.subject_id}_{condition}.csv", tb, vo2, vco2)
     net = metrics.metabolic_cost(tb, vo2, vco2, rest=(30.0, REST_S), last_s=120.0)
     gross = float(np.mean(log.truth.metabolic_w[-round(120 * fs) :]))
     return ConditionResult(
@@ -168,11 +180,19 @@ def treadmill(
     seed: int = 0,
     jobs: int = 2,
     on_done: Callable[[], None] | None = None,
+    calorimetry_dir: Path | None = None,
 ) -> TreadmillResult:
     """The paper's treadmill protocol (§II-C): each subject walks ``walk_s`` at 1.1 m/s without
     the device and with it at fixed β (2.3 in the paper), after 2 min standing rest."""
     items = [
-        (s, worn, beta, walk_s, seed * 1000 + i * 2 + int(worn))
+        (
+            s,
+            worn,
+            beta,
+            walk_s,
+            seed * 1000 + i * 2 + int(worn),
+            str(calorimetry_dir) if calorimetry_dir else None,
+        )
         for i, s in enumerate(subjects)
         for worn in (False, True)
     ]

@@ -13,6 +13,7 @@ import numpy as np
 
 from device.sim.gait import TERRAIN_CODES
 from ground_station import analysis, offline, plots
+from ground_station.calorimetry import MetabolicChange
 from ground_station.recording import DeviceRecording
 from shared.config import Terrain
 
@@ -144,10 +145,30 @@ def write_csv(reports: list[DeviceReport], path: Path) -> None:
                 w.writerow([r.device_id, *(getattr(row, c) for c in COLUMNS)])
 
 
-def write_html(reports: list[DeviceReport], source: Path, path: Path) -> None:
+def write_html(
+    reports: list[DeviceReport],
+    source: Path,
+    path: Path,
+    metabolic: MetabolicChange | None = None,
+) -> None:
     parts = [
         f"<h1>negdamp session report</h1><p>Recording: <code>{html.escape(str(source))}</code></p>"
     ]
+    if metabolic is not None:
+        m = metabolic
+        rows = "".join(
+            f"<tr><td>{name}</td><td><code>{html.escape(t.path)}</code></td>"
+            f"<td>{t.net_w:.1f}</td><td>{t.net_w_kg:.2f}</td></tr>"
+            for name, t in (("exo", m.exo), ("no exo", m.noexo))
+        )
+        parts.append(
+            "<h2>Metabolic cost (indirect calorimetry, Weir equation; §II-E)</h2>"
+            f"<p>Mean of the last {m.last_s:g} s minus the rest {m.rest_s[0]:g}–"
+            f"{m.rest_s[1]:g} s of each file. Change (MC<sub>exo</sub> − MC<sub>noexo</sub>)"
+            f" / MC<sub>noexo</sub>: <b>{m.change_pct:+.1f} %</b></p>"
+            "<table><tr><th>trial</th><th>file</th><th>net W</th><th>net W/kg</th></tr>"
+            f"{rows}</table>"
+        )
     for r in reports:
         parts.append(
             f"<h2>{html.escape(r.device_id)}</h2><p>{r.samples} samples, "

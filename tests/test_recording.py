@@ -42,7 +42,7 @@ def test_analyze_writes_table_json_csv_and_a_self_contained_report(
         "analyze", str(path), "--out", str(tmp_path / "a"), "--json", str(tmp_path / "a.json")
     )
     assert proc.returncode == 0, proc.stderr
-    rep = json.loads((tmp_path / "a.json").read_text())[0]
+    rep = json.loads((tmp_path / "a.json").read_text())["devices"][0]
     assert rep["samples"] == n
     tags = {r["tag"] for r in rep["terrains"]}
     assert {"FW", "SA"} <= tags
@@ -89,7 +89,7 @@ def test_truncated_recording_is_read_up_to_where_it_ends(
         "analyze", str(cut), "--out", str(tmp_path / "a"), "--json", str(tmp_path / "a.json")
     )
     assert proc.returncode == 0, proc.stderr
-    got = json.loads((tmp_path / "a.json").read_text())[0]["samples"]
+    got = json.loads((tmp_path / "a.json").read_text())["devices"][0]["samples"]
     assert 0 < got < n
 
 
@@ -119,3 +119,63 @@ def test_not_mcap_unknown_schema_and_corrupt_message_are_clear_errors(tmp_path: 
         "123 ns",
         "malformed",
     )
+
+
+def test_analyze_with_calorimetry_gives_the_weir_mc_change_of_the_treadmill_protocol(
+    session: tuple[Path, int], tmp_path: Path
+) -> None:
+    # The simulator's treadmill protocol writes its calorimetry; analyze, given the same files,
+    # must find the MC change the protocol's Table I reports (§II-E).
+    cal = tmp_path / "cal"
+    proc = negdamp(
+        "sim",
+        "treadmill",
+        "--subjects",
+        "1",
+        "--minutes",
+        "2.5",
+        "--calorimetry-out",
+        str(cal),
+        "--out",
+        str(tmp_path / "t"),
+        "--json",
+        str(tmp_path / "t.json"),
+    )
+    assert proc.returncode == 0, proc.stderr
+    table1 = json.loads((tmp_path / "t.json").read_text())["subjects"][0]
+    sid = table1["subject"]["subject_id"]
+    exo, noexo = cal / f"{sid}_exo.csv", cal / f"{sid}_noexo.csv"
+    path, _ = session
+    proc = negdamp(
+        "analyze",
+        str(path),
+        "--calorimetry",
+        str(exo),
+        str(noexo),
+        "--out",
+        str(tmp_path / "a"),
+        "--json",
+        str(tmp_path / "a.json"),
+    )
+    assert proc.returncode == 0, proc.stderr
+    m = json.loads((tmp_path / "a.json").read_text())["metabolic"]
+    # (The CSV keeps 6 decimals of L/min: agreement to well under a tenth of a percent point.)
+    assert m["change_pct"] == pytest.approx(table1["mc_change_pct"], abs=0.02)
+    assert m["noexo"]["net_w"] == pytest.approx(table1["noexo"]["metabolic_net_w"], rel=1e-4)
+    assert m["change_pct"] < 0  # the device helps in the model
+    assert f"change {m['change_pct']:+.1f} %" in proc.stdout
+    rows = (tmp_path / "a" / "metabolic.csv").read_text().splitlines()
+    assert rows[0].startswith("trial,file")
+    assert len(rows) == 3
+    assert "Metabolic cost" in (tmp_path / "a" / "report.html").read_text()
+    # Bad files and options: a clear error naming the file, line and column.
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,vo2_l_min,vco2_l_min\n0,0.3,0.25\n3,abc,0.25\n6,0.3,0.25\n")
+    for args, needle in (
+        ([str(bad), str(noexo)], f"{bad}: line 3, column 'vo2_l_min': 'abc' is not a number"),
+        ([str(tmp_path / "none.csv"), str(noexo)], "none.csv: No such file"),
+        ([str(exo), str(noexo), "--rest", "9:3"], "--rest must be T0:T1"),
+        ([str(exo), str(noexo), "--last", "9999"], "shorter than last_s"),
+    ):
+        proc = negdamp("analyze", str(path), "--out", str(tmp_path / "b"), "--calorimetry", *args)
+        _clean_error(proc, needle)
