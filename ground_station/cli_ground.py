@@ -166,4 +166,13 @@ def run(args: argparse.Namespace) -> int:
             f"{d['windows_scored']} windows scored, {d['windows_failed']} failed",
             file=sys.stderr,
         )
+    if recorder is not None and recorder.error:
+        # Tuning went on (the recorder has its own thread); the exit status says the record is
+        # incomplete.
+        print(
+            f"negdamp ground: error: {recorder.error} after {recorder.sink.messages} messages; "
+            "tuning and the devices were not affected",
+            file=sys.stderr,
+        )
+        return 1
     return 0

@@ -422,6 +422,46 @@ def test_recorder_killed_recover_keeps_all_but_the_last_second(tmp_path: Path) -
     assert last_tick - ticks[-1] <= 500  # at most 1 s at 500 Hz lost to the SIGKILL
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_disk_full_stops_recording_with_a_clear_error_and_tuning_goes_on(tmp_path: Path) -> None:
+    # /dev/full accepts the open and fails every write with ENOSPC, as a full disk does.
+    port = free_port()
+    with processes() as procs:
+        device = _device(procs, tmp_path, port, 12.0)
+        ground = Proc(
+            [
+                "ground",
+                "--connect",
+                endpoint(port),
+                "--record",
+                "/dev/full",
+                "--rerun",
+                "off",
+                "--out",
+                str(tmp_path / "g"),
+                "--study-dir",
+                str(tmp_path / "s"),
+            ],
+            tmp_path / "ground.log",
+        )
+        procs.append(ground)
+        wait_for("the device's end", lambda: not device.alive() or None, 60.0, 0.2)
+        assert ground.stop() == 1, ground.output()
+    out = ground.output()
+    assert "error: recording to /dev/full stopped: No space left on device" in out, out
+    assert "Traceback" not in out
+    g = json.loads((tmp_path / "g" / "station_summary.json").read_text())
+    assert g["recording"]["error"].endswith("No space left on device")
+    d = g["devices"]["exo1"]
+    assert d["windows_scored"] >= 2, d
+    assert d["gaps"] == 0
+    dev = json.loads((tmp_path / "device.json").read_text())
+    assert dev["telemetry_dropped"] == 0
+    assert dev["commands_accepted"] >= d["windows_scored"]
+    # Everything from the station's arrival on (it joins the already running device).
+    assert dev["telemetry_samples"] - 2000 < d["samples_received"] <= dev["telemetry_samples"]
+
+
 def test_replay_to_zenoh_keeps_the_recorded_timing(tmp_path: Path) -> None:
     # Record a short live session first.
     port = free_port()
