@@ -16,7 +16,7 @@ import msgspec
 from device.backends import BACKENDS, BackendOptions
 from device.link import ZenohLink
 from device.runtime import DeviceCore, cpu_seconds, run_loop, shutdown
-from device.timing import LoopTimer, MonotonicClock
+from device.timing import REALTIME_PRIORITY, LoopTimer, MonotonicClock, set_realtime
 from shared.config import (
     CourseConfig,
     DeviceConfig,
@@ -40,6 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fallback", choices=[f.value for f in Fallback])
     parser.add_argument("--duration", type=float, help="seconds to run (default: until stopped)")
     parser.add_argument("--summary", metavar="PATH", help="write a summary JSON at exit")
+    parser.add_argument(
+        "--realtime",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help=f"run the loop thread under SCHED_FIFO {REALTIME_PRIORITY}: auto (when permitted; "
+        "default), on (refuse to start otherwise), off",
+    )
     add_zenoh_arguments(parser)
 
 
@@ -96,7 +103,28 @@ def run_cmd(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
-    core.event("info", "start", f"device started ({backend.metadata().kind})", clock.now())
+    # The loop runs on this thread; Zenoh's and the publisher's threads exist already and keep
+    # the ordinary policy.
+    realtime = "off"
+    if args.realtime != "off":
+        why_not = set_realtime(REALTIME_PRIORITY)
+        if why_not is None:
+            realtime = f"SCHED_FIFO {REALTIME_PRIORITY}"
+        elif args.realtime == "on":
+            link.close()
+            session.close()
+            raise NegdampError(f"--realtime on: {why_not}")
+        else:
+            realtime = f"off: {why_not}"
+            print(
+                f"negdamp device: warning: {why_not}; the loop runs unprioritised", file=sys.stderr
+            )
+    core.event(
+        "info",
+        "start",
+        f"device started ({backend.metadata().kind}; loop scheduling {realtime})",
+        clock.now(),
+    )
     try:
         run_loop(core, timer, clock, duration_s=args.duration, should_stop=stop)
     finally:
@@ -119,6 +147,7 @@ def run_cmd(args: argparse.Namespace) -> int:
         "work_us_p50": final.loop.work_p50_us,
         "work_us_p99": final.loop.work_p99_us,
         "wall_s": time.monotonic() - core.t0,
+        "realtime": realtime,
         "cpu_pct": 100.0 * (cpu_seconds() - cpu0) / max(1e-9, time.monotonic() - core.t0),
     }
     if args.summary:

@@ -20,6 +20,7 @@ Only the standard library and numpy: this module runs on the device (DESIGN §1)
 from __future__ import annotations
 
 import math
+import os
 import re
 import shutil
 import subprocess
@@ -516,3 +517,22 @@ def run_cyclictest(
     if proc.returncode != 0:
         raise CyclictestError(f"cyclictest exited {proc.returncode}: {proc.stderr.strip()[-500:]}")
     return parse_cyclictest(proc.stdout, late_threshold_us=late_threshold_us, command=cmd)
+
+
+REALTIME_PRIORITY = 80
+"""SCHED_FIFO priority of the loop thread: above ordinary threads and IRQ threads' default 50,
+below the kernel's watchdogs (99)."""
+
+
+def set_realtime(priority: int = REALTIME_PRIORITY) -> str | None:
+    """Put the calling thread under SCHED_FIFO at ``priority`` (Linux; as real exoskeleton
+    loops run, ideally on a PREEMPT_RT kernel). Returns None on success, else why not (not
+    permitted without CAP_SYS_NICE / an rtprio limit, or not Linux). Threads started *later*
+    from this thread inherit the policy: call it after the link's threads exist."""
+    if not hasattr(os, "sched_setscheduler"):
+        return "SCHED_FIFO is not available on this platform"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, ValueError) as exc:
+        return f"SCHED_FIFO {priority} not permitted ({exc})"
+    return None

@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from device.timing import set_realtime
 from ground_station import live
 from ground_station.output import table, write_json
 from ground_station.recording import load
@@ -80,6 +81,10 @@ def run(args: argparse.Namespace) -> int:
         return _to_rerun(args, path)
     args.speed = 1.0 if args.speed is None else args.speed
     session = open_session(zenoh_from_args(ZenohConfig(), args))
+    if args.speed > 0:
+        # Paced replay: this thread sends on time, like the device's loop (Zenoh's threads,
+        # created above, keep the ordinary policy). Best effort: unprivileged, it runs as is.
+        set_realtime()
     try:
         time.sleep(0.5)  # let subscribers on the other end see our publishers' routes
         t0 = time.monotonic()

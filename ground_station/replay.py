@@ -123,6 +123,14 @@ def to_zenoh(
         if end_s is not None and rel > end_s:
             break
         selected.append((rel, m.topic, m.data))
+    # Every publisher before the first message: declaring one takes milliseconds, which would
+    # land between two messages due 20 ms apart.
+    for _, topic, _ in selected:
+        key = topic if prefix is None else f"{prefix.rstrip('/')}/{topic}"
+        if key not in pubs:
+            pubs[key] = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
     sent = 0
     gc.collect()
     gc.disable()
@@ -137,13 +145,7 @@ def to_zenoh(
                 while clock() < due:
                     pass
             key = topic if prefix is None else f"{prefix.rstrip('/')}/{topic}"
-            pub = pubs.get(key)
-            if pub is None:
-                pub = session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.BLOCK
-                )
-                pubs[key] = pub
-            pub.put(data)
+            pubs[key].put(data)
             sent += 1
     finally:
         gc.enable()

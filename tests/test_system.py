@@ -516,12 +516,11 @@ def test_replay_to_zenoh_keeps_the_recorded_timing(tmp_path: Path) -> None:
     rec_dt = np.diff([t for t, _ in recorded]) * 1e-9
     got_dt = np.diff([t for t, _ in arrivals])
     err_ms = np.abs(got_dt - rec_dt) * 1e3
-    # The target is p99 ≤ 2 ms. With the low-latency transport a 30 s replay measured
-    # 1.0–1.1 ms, but runs of this VM also gave 2.5–4 ms (one late message spoils two
-    # intervals), so this test holds the replay to what the link reliably gives: the median is
-    # the replay's own precision, the p99 the VM's.
+    # The target: p99 ≤ 2 ms. The paced replay runs under SCHED_FIFO where permitted
+    # (as here), over Zenoh's low-latency transport on both ends; runs measured p99 0.27–0.86 ms.
+    # (The first message of a fresh route arrives ~6 ms late once: one interval in ~300.)
     assert np.percentile(err_ms, 50) <= 0.5, np.percentile(err_ms, [50, 99, 100])
-    assert np.percentile(err_ms, 99) <= 5.0, np.percentile(err_ms, [50, 99, 100])
+    assert np.percentile(err_ms, 99) <= 2.0, np.percentile(err_ms, [50, 99, 100])
 
 
 def test_operator_stop_and_resume_from_the_command_line(tmp_path: Path) -> None:

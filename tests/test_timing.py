@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import shutil
 import subprocess
+import threading
 from collections.abc import Callable
 
 import numpy as np
@@ -23,6 +25,7 @@ from device.timing import (
     naive_sleep_loop,
     parse_cyclictest,
     run_cyclictest,
+    set_realtime,
 )
 
 PERIOD = 0.002
@@ -413,3 +416,24 @@ def test_run_cyclictest_real_run_parses() -> None:
     assert 0.0 <= r.min_us <= r.avg_us <= r.max_us
     assert 0.0 <= r.late_fraction <= 1.0
     assert "-l" in r.command
+
+
+def test_set_realtime_puts_the_calling_thread_under_sched_fifo_or_says_why_not() -> None:
+    seen: list[object] = []
+
+    def probe() -> None:  # a thread of its own: the test process keeps its policy
+        why_not = set_realtime(10)
+        seen.append(why_not)
+        seen.append(os.sched_getscheduler(0))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join(10)
+    why_not, policy = seen
+    if why_not is None:
+        assert policy == os.SCHED_FIFO
+    else:
+        assert "not permitted" in str(why_not) or "not available" in str(why_not)
+        assert policy != os.SCHED_FIFO
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
