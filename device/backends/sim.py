@@ -87,6 +87,8 @@ class SimBackend(Backend):
             jit=jit,
             prefetch=prefetch,
         )
+        self._truth_chunk: tuple[list[Any], ...] | None = None
+        self._gait_w: list[float] = []
         self._carried_kg = (
             self.motor.exo_mass_kg - 2.0 * self.motor.thigh_cuff_mass_kg if worn else 0.0
         )
@@ -135,18 +137,28 @@ class SimBackend(Backend):
         if pl.k == 0:
             return None
         i = pl.index - 1
-        terrain, ph_l, ph_r, hs_l, hs_r, speed = pl.truth_lists
+        lists = pl.truth_lists
+        if lists is not self._truth_chunk:
+            # Once per chunk: the part of the metabolic proxy that depends on terrain and speed
+            # alone (what :func:`metabolic_rate_w` adds to the hips' cost), as a list.
+            self._truth_chunk = lists
+            terrain_c, speed_c = lists[0], lists[5]
+            m = self.subject.mass_kg
+            self._gait_w = [
+                metabolic_rate_w(c, v, m, self._carried_kg, 0.0)
+                for c, v in zip(terrain_c, speed_c, strict=True)
+            ]
+        terrain, ph_l, ph_r, hs_l, hs_r, _ = lists
         _, _, _, _, _, _, th_l, th_r, dq_l, dq_r, hip = pl.sample
-        code = terrain[i]
         return GroundTruth(
-            code,
+            terrain[i],
             ph_l[i],
             ph_r[i],
             hs_l[i],
             hs_r[i],
             th_l * dq_l,
             th_r * dq_r,
-            metabolic_rate_w(code, speed[i], self.subject.mass_kg, self._carried_kg, hip),
+            self._gait_w[i] + hip,
         )
 
     def truth_log(self) -> TruthLog:
