@@ -16,7 +16,13 @@ import msgspec
 from device.backends import BACKENDS, BackendOptions
 from device.link import ZenohLink
 from device.runtime import DeviceCore, cpu_seconds, run_loop, shutdown
-from device.timing import REALTIME_PRIORITY, LoopTimer, MonotonicClock, set_realtime
+from device.timing import (
+    REALTIME_PRIORITY,
+    LoopTimer,
+    MonotonicClock,
+    lock_memory,
+    set_realtime,
+)
 from shared.config import (
     CourseConfig,
     DeviceConfig,
@@ -40,6 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fallback", choices=[f.value for f in Fallback])
     parser.add_argument("--duration", type=float, help="seconds to run (default: until stopped)")
     parser.add_argument("--summary", metavar="PATH", help="write a summary JSON at exit")
+    parser.add_argument(
+        "--count",
+        type=int,
+        default=1,
+        help="simulated devices in this process (a fleet): ids exo1 … exoN from the device id's "
+        "prefix, seeds seed … seed+N−1 (default 1)",
+    )
     parser.add_argument(
         "--realtime",
         choices=["auto", "on", "off"],
@@ -69,11 +82,17 @@ def run_cmd(args: argparse.Namespace) -> int:
     cfg = load_config(args)
     subject = load_toml(args.subject, SubjectConfig) if args.subject else None
     course = load_toml(args.course, CourseConfig) if args.course else None
-    backend = BACKENDS[args.backend](
-        BackendOptions(
-            loop_hz=cfg.controller.loop_hz, seed=args.seed, subject=subject, course=course
+    if not 1 <= args.count <= 256:
+        raise NegdampError(f"--count must be 1–256, got {args.count}")
+    ids = fleet_ids(cfg.device_id, args.count)
+    backends = [
+        BACKENDS[args.backend](
+            BackendOptions(
+                loop_hz=cfg.controller.loop_hz, seed=args.seed + i, subject=subject, course=course
+            )
         )
-    )
+        for i in range(args.count)
+    ]
     # A short GIL switch interval: the loop thread gets the interpreter back within 0.5 ms of its
     # deadline even while the publisher thread is encoding (default 5 ms).
     sys.setswitchinterval(0.0005)
@@ -86,32 +105,48 @@ def run_cmd(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     session = open_session(cfg.zenoh)
     clock = MonotonicClock()
-    config_json = json.dumps(
-        {"device": msgspec.to_builtins(cfg), "backend": dataclasses.asdict(backend.metadata())}
-    ).encode()
-    link = ZenohLink(
-        session, cfg.device_id, queue_size=cfg.queue_batches, config_reply=lambda: config_json
-    )
+    cores: list[DeviceCore] = []
+    links: list[ZenohLink] = []
+    for dev_id, backend in zip(ids, backends, strict=True):
+        dcfg = msgspec.structs.replace(cfg, device_id=dev_id)
+        config_json = json.dumps(
+            {
+                "device": msgspec.to_builtins(dcfg),
+                "backend": dataclasses.asdict(backend.metadata()),
+            }
+        ).encode()
+        link = ZenohLink(
+            session,
+            dev_id,
+            queue_size=cfg.queue_batches,
+            config_reply=lambda c=config_json: c,  # type: ignore[misc]
+        )
+        links.append(link)
+        cores.append(DeviceCore(dcfg, backend, link, clock.now()))
     timer = LoopTimer(1.0 / cfg.controller.loop_hz, clock=clock)
-    core = DeviceCore(cfg, backend, link, clock.now())
     cpu0 = cpu_seconds()
     where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or "default endpoints"
+    what = backends[0].metadata().description if args.count == 1 else f"{args.count} devices"
     print(
-        f"negdamp device {cfg.device_id}: {backend.metadata().description}; "
-        f"{cfg.controller.loop_hz:g} Hz, {cfg.start_mode} mode, zenoh {cfg.zenoh.mode.value} "
+        f"negdamp device {ids[0] if args.count == 1 else ', '.join(ids)}: {what}; "
+        f"{cfg.controller.loop_hz:g} Hz, {cfg.start_mode} mode, zenoh {cfg.zenoh.mode_name} "
         f"on {where}",
         file=sys.stderr,
         flush=True,
     )
-    # The loop runs on this thread; Zenoh's and the publisher's threads exist already and keep
+    # The loop runs on this thread; Zenoh's and the publishers' threads exist already and keep
     # the ordinary policy.
     realtime = "off"
     if args.realtime != "off":
         why_not = set_realtime(REALTIME_PRIORITY)
         if why_not is None:
-            realtime = f"SCHED_FIFO {REALTIME_PRIORITY}"
+            unlocked = lock_memory()
+            realtime = f"SCHED_FIFO {REALTIME_PRIORITY}" + (
+                f", memory not locked: {unlocked}" if unlocked else ", memory locked"
+            )
         elif args.realtime == "on":
-            link.close()
+            for link in links:
+                link.close()
             session.close()
             raise NegdampError(f"--realtime on: {why_not}")
         else:
@@ -119,45 +154,67 @@ def run_cmd(args: argparse.Namespace) -> int:
             print(
                 f"negdamp device: warning: {why_not}; the loop runs unprioritised", file=sys.stderr
             )
-    core.event(
-        "info",
-        "start",
-        f"device started ({backend.metadata().kind}; loop scheduling {realtime})",
-        clock.now(),
-    )
+    for core in cores:
+        core.event(
+            "info",
+            "start",
+            f"device started ({core.info.kind}; loop scheduling {realtime})",
+            clock.now(),
+        )
     try:
-        run_loop(core, timer, clock, duration_s=args.duration, should_stop=stop)
+        run_loop(cores, timer, clock, duration_s=args.duration, should_stop=stop)
     finally:
-        shutdown(core, timer, clock)
+        shutdown(cores, timer, clock)
         stats = timer.stats()
-        final = core.status(clock.now(), timer, 0.0)
-        link.send("status", final)
-        link.close()
+        finals = [core.status(clock.now(), timer, 0.0) for core in cores]
+        for link, final in zip(links, finals, strict=True):
+            link.send("status", final)
+            link.close()
         session.close()
+    wall = time.monotonic() - cores[0].t0
+    per: list[dict[str, object]] = [
+        {
+            "device_id": core.cfg.device_id,
+            "ticks": core.tick,
+            "telemetry_batches": core.counters.batches,
+            "telemetry_samples": core.tick,
+            "telemetry_dropped": link.dropped,
+            "commands_accepted": core.counters.accepted,
+            "commands_rejected": final.commands_rejected,
+            "state": core.state.name.lower(),
+            "work_us_p50": final.loop.work_p50_us,
+            "work_us_p99": final.loop.work_p99_us,
+        }
+        for core, link, final in zip(cores, links, finals, strict=True)
+    ]
     summary = {
-        "device_id": cfg.device_id,
-        "ticks": core.tick,
+        **per[0],
         "timing": dataclasses.asdict(stats),
-        "telemetry_batches": core.counters.batches,
-        "telemetry_samples": core.tick,
-        "telemetry_dropped": link.dropped,
-        "commands_accepted": core.counters.accepted,
-        "commands_rejected": final.commands_rejected,
-        "state": core.state.name.lower(),
-        "work_us_p50": final.loop.work_p50_us,
-        "work_us_p99": final.loop.work_p99_us,
-        "wall_s": time.monotonic() - core.t0,
+        "wall_s": wall,
         "realtime": realtime,
-        "cpu_pct": 100.0 * (cpu_seconds() - cpu0) / max(1e-9, time.monotonic() - core.t0),
+        "cpu_pct": 100.0 * (cpu_seconds() - cpu0) / max(1e-9, wall),
     }
+    if args.count > 1:
+        summary["fleet"] = per
     if args.summary:
         Path(args.summary).write_text(json.dumps(summary, indent=2))
+    accepted = sum(core.counters.accepted for core in cores)
     print(
-        f"negdamp device {cfg.device_id}: stopped after {core.tick} ticks, "
-        f"{stats.late_ticks} late, {core.counters.accepted} commands accepted",
+        f"negdamp device {ids[0] if args.count == 1 else f'fleet of {args.count}'}: stopped "
+        f"after {cores[0].tick} ticks, {stats.late_ticks} late, {accepted} commands accepted",
         file=sys.stderr,
     )
     return 0
+
+
+def fleet_ids(device_id: str, count: int) -> list[str]:
+    """``exo1`` with 3 → exo1, exo2, exo3 (a trailing number is the first index; otherwise
+    ``name`` → name1 … nameN). One device keeps its id as given."""
+    if count == 1:
+        return [device_id]
+    stem = device_id.rstrip("0123456789")
+    first = int(device_id[len(stem) :] or 1)
+    return [f"{stem}{first + i}" for i in range(count)]
 
 
 def run(args: argparse.Namespace) -> int:

@@ -376,7 +376,7 @@ def cpu_seconds() -> float:
 
 
 def run_loop(
-    core: DeviceCore,
+    core: DeviceCore | Sequence[DeviceCore],
     timer: LoopTimer,
     clock: Clock,
     *,
@@ -385,9 +385,13 @@ def run_loop(
 ) -> None:
     """The loop: wait for the deadline, do one tick, measure the work; status at ``status_hz``.
 
-    The loop ends after ``duration_s`` of ticks, or when ``should_stop`` is set (signals).
+    ``core`` may be several devices (a simulated fleet in one process): each tick steps every
+    one of them in turn on the same deadline. The loop ends after ``duration_s`` of ticks, or
+    when ``should_stop`` is set (signals).
     """
-    n = None if duration_s is None else round(duration_s * core.cfg.controller.loop_hz)
+    cores = [core] if isinstance(core, DeviceCore) else list(core)
+    first = cores[0]
+    n = None if duration_s is None else round(duration_s * first.cfg.controller.loop_hz)
     stop = should_stop.is_set
     # No full garbage collections in the loop: a gen-2 pass over every object of the process
     # stalled it for ~80 ms. Startup objects are frozen out of the collector's sight, automatic
@@ -398,47 +402,64 @@ def run_loop(
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
-        _loop(core, timer, clock, n, stop)
+        _loop(cores, timer, clock, n, stop)
     finally:
         if gc_was_enabled:
             gc.enable()
-    core.flush(clock.now())
+    for c in cores:
+        c.flush(clock.now())
 
 
 def _loop(
-    core: DeviceCore, timer: LoopTimer, clock: Clock, n: int | None, stop: Callable[[], bool]
+    cores: list[DeviceCore],
+    timer: LoopTimer,
+    clock: Clock,
+    n: int | None,
+    stop: Callable[[], bool],
 ) -> None:
-    work = core.work_us
+    first = cores[0]
     cpu0, wall0 = cpu_seconds(), time.monotonic()
     cpu_pct = 0.0
     overruns = 0
-    while not stop() and (n is None or core.tick < n):
+    status_every = first._status_every
+    while not stop() and (n is None or first.tick < n):
         late = timer.wait()
         t = clock.now()
         if late > OVERRUN_EVENT_S and overruns < MAX_OVERRUN_EVENTS:
             overruns += 1
-            core.event("warn", "overrun", f"tick {core.tick} woke {late * 1e3:.1f} ms late", t)
-        core.step(t)
-        work.append((clock.now() - t) * 1e6)
-        if len(work) > 20000:
-            del work[:10000]
-        if core.tick % core._status_every == 0:
+            for c in cores:
+                c.event("warn", "overrun", f"tick {c.tick} woke {late * 1e3:.1f} ms late", t)
+        for c in cores:
+            t0 = clock.now()
+            c.step(t0)
+            work = c.work_us
+            work.append((clock.now() - t0) * 1e6)
+            if len(work) > 20000:
+                del work[:10000]
+        if first.tick % status_every == 0:
             cpu1, wall1 = cpu_seconds(), time.monotonic()
             if wall1 > wall0:
                 cpu_pct = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
             cpu0, wall0 = cpu1, wall1
-            core.link.send("status", core.status(t, timer, cpu_pct))
+            for c in cores:
+                c.link.send("status", c.status(t, timer, cpu_pct))
             # Young generations with every status; everything every ~10 s (cheap once frozen).
-            gc.collect(2 if core.tick % (50 * core._status_every) == 0 else 1)
+            gc.collect(2 if first.tick % (50 * status_every) == 0 else 1)
 
 
-def shutdown(core: DeviceCore, timer: LoopTimer, clock: Clock, ticks: int = 25) -> None:
+def shutdown(
+    core: DeviceCore | Sequence[DeviceCore], timer: LoopTimer, clock: Clock, ticks: int = 25
+) -> None:
     """Zero torque out: keep ticking while stopping so the torque slews to zero (50 ms at the
     default limits), then command exact zeros and close the backend."""
-    core.stop(clock.now(), "shutdown")
+    cores = [core] if isinstance(core, DeviceCore) else list(core)
+    for c in cores:
+        c.stop(clock.now(), "shutdown")
     for _ in range(ticks):
         timer.wait()
-        core.step(clock.now())
-    core.backend.write(0.0, 0.0)
-    core.backend.close()
-    core.flush(clock.now())
+        for c in cores:
+            c.step(clock.now())
+    for c in cores:
+        c.backend.write(0.0, 0.0)
+        c.backend.close()
+        c.flush(clock.now())

@@ -536,3 +536,21 @@ def set_realtime(priority: int = REALTIME_PRIORITY) -> str | None:
     except (OSError, ValueError) as exc:
         return f"SCHED_FIFO {priority} not permitted ({exc})"
     return None
+
+
+def lock_memory() -> str | None:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault (a disk read, a swap-in) can stall
+    the loop. Returns None on success, else why not (RLIMIT_MEMLOCK too small without
+    CAP_IPC_LOCK — systemd: ``LimitMEMLOCK=infinity`` — or not Linux)."""
+    import ctypes  # noqa: PLC0415
+    import ctypes.util  # noqa: PLC0415
+
+    name = ctypes.util.find_library("c")
+    if not name:
+        return "no C library to call mlockall"
+    libc = ctypes.CDLL(name, use_errno=True)
+    mcl_current, mcl_future = 1, 2
+    if libc.mlockall(mcl_current | mcl_future) != 0:
+        err = ctypes.get_errno()
+        return f"mlockall not permitted ({os.strerror(err)})"
+    return None

@@ -246,6 +246,8 @@ def bench_system(repeats: int) -> list[BenchResult]:
                 tmp,
                 "--json",
                 f"{tmp}/s.json",
+                "--rerun",
+                "off",  # the viewer's cost is benchmarked on its own (rerun)
             ],
             capture_output=True,
             text=True,
@@ -340,6 +342,86 @@ def bench_system(repeats: int) -> list[BenchResult]:
             repeats=1,
         ),
     ]
+
+
+FLEET_SIZES = (4, 16, 32)
+FLEET_SECONDS = 60.0
+
+
+def bench_fleet(repeats: int) -> list[BenchResult]:
+    """One ground station tuning N simulated devices (one device process) for a minute each:
+    windows scored per device per minute, failed windows, the worst device's β round trip p99,
+    the station's and the device process's CPU, the device loop's late ticks."""
+    results = []
+    for n in FLEET_SIZES:
+        with tempfile.TemporaryDirectory(prefix="negdamp-bench-") as tmp:
+            proc = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "shared.cli",
+                    "demo",
+                    "--devices",
+                    str(n),
+                    "--duration",
+                    str(FLEET_SECONDS),
+                    "--out",
+                    tmp,
+                    "--json",
+                    f"{tmp}/s.json",
+                    "--rerun",
+                    "off",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=FLEET_SECONDS + 240,
+                check=False,
+            )
+            if proc.returncode != 0:
+                raise NegdampError(f"the {n}-device demo failed: {proc.stderr.strip()[-500:]}")
+            s = json.loads(Path(f"{tmp}/s.json").read_text())
+            ground = json.loads(Path(f"{tmp}/ground/summary.json").read_text())
+        fleet = s.get("fleet") or [s]
+        per_min = statistics.mean(d["windows_scored"] for d in fleet) / (FLEET_SECONDS / 60.0)
+        failed = sum(d["windows_failed"] for d in fleet)
+        rtts = [d["round_trip_ms_p99"] for d in fleet if d["round_trip_ms_p99"] is not None]
+        gaps = sum(d["gaps"] if "gaps" in d else d["telemetry_gaps"] for d in fleet)
+        results += [
+            BenchResult(
+                name=f"fleet {n}: windows scored per device per minute",
+                value=per_min,
+                unit="/min",
+                baseline="failed windows (all devices)",
+                baseline_value=float(failed),
+                ratio=None,
+                target="≤ 24 (2 s window + 0.5 s settle); 30 with no settling",
+                ok=None,
+                repeats=1,
+            ),
+            BenchResult(
+                name=f"fleet {n}: β round trip p99, worst device",
+                value=max(rtts) if rtts else math.nan,
+                unit="ms",
+                baseline="median device",
+                baseline_value=statistics.median(rtts) if rtts else None,
+                ratio=None,
+                target="≤ 50 ms",
+                ok=bool(rtts) and max(rtts) <= 50.0,
+                repeats=1,
+            ),
+            BenchResult(
+                name=f"fleet {n}: ground station CPU",
+                value=ground["cpu_pct"],
+                unit="% of a core",
+                baseline="device process CPU",
+                baseline_value=s["device_cpu_pct"],
+                ratio=None,
+                target=f"telemetry gaps {gaps}; device late ticks {100 * s['late_fraction']:.2f} %",
+                ok=None,
+                repeats=1,
+            ),
+        ]
+    return results
 
 
 def _session_batches(seconds: float) -> list[bytes]:
@@ -586,6 +668,7 @@ BENCHMARKS: dict[str, Callable[[int], BenchResult | list[BenchResult]]] = {
     "system": bench_system,
     "recording": bench_recording,
     "rerun": bench_rerun,
+    "fleet": bench_fleet,
 }
 
 

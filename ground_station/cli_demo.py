@@ -64,6 +64,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--endpoint", help="loopback endpoint, default tcp/127.0.0.1:<free port>")
     parser.add_argument("--out", help="output folder (default runs/demo-<timestamp>)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--devices",
+        type=int,
+        default=1,
+        help="simulated devices (one process; ids exo1 … exoN), all tuned by one station",
+    )
     parser.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
     live.add_arguments(parser, headless_default="save OUT/session.rrd")
 
@@ -95,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
     duration = args.duration if args.duration is not None else course.duration_s
     if not 0 < duration <= course.duration_s:
         raise NegdampError(f"--duration must be in (0, {course.duration_s:g}] s, got {duration}")
+    if not 1 <= args.devices <= 64:
+        raise NegdampError(f"--devices must be 1–64, got {args.devices}")
     out = run_dir(args.out, "demo")
     view = live.options_from_args(args, live.Options(live.Mode.SAVE, path=out / "session.rrd"))
     view_args = ["--rerun", view.mode.value]
@@ -151,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
             str(args.seed),
             "--summary",
             str(out / "device_summary.json"),
+            "--count",
+            str(args.devices),
         ]
         if args.course:
             dev_args += ["--course", args.course]
@@ -169,7 +179,9 @@ def run(args: argparse.Namespace) -> int:
     summary = build_summary(out, endpoint, wall)
     print_summary(summary)
     rec = out / "ground" / "recording.mcap"
-    if rec.exists():
+    if rec.exists() and args.devices > 4:
+        print(f"\nrecording {rec} (analyze it with: negdamp analyze {rec})")
+    elif rec.exists():
         recs = {d: r for d, r in load(rec).items() if r.arrays}
         (out / "analysis").mkdir(exist_ok=True)
         reports = [analyze_device(r, 65.8, out / "analysis") for r in recs.values()]
@@ -224,6 +236,24 @@ def build_summary(out: Path, endpoint: str, wall_s: float) -> dict[str, Any]:
         "best_beta": (g.get("best") or {}).get("beta"),
         "terrains": [],
     }
+    if "fleet" in dev:
+        fleet = []
+        for d in dev["fleet"]:
+            gd = gs["devices"].get(d["device_id"], {})
+            fleet.append(
+                {
+                    "device_id": d["device_id"],
+                    "samples_sent": d["telemetry_samples"],
+                    "samples_received": gd.get("samples_received", 0),
+                    "gaps": gd.get("gaps", 0),
+                    "windows_scored": gd.get("windows_scored", 0),
+                    "windows_failed": gd.get("windows_failed", 0),
+                    "round_trip_ms_p99": gd.get("round_trip_ms_p99"),
+                    "commands_accepted": d["commands_accepted"],
+                    "best_beta": (gd.get("best") or {}).get("beta"),
+                }
+            )
+        summary["fleet"] = fleet
     npz = out / "ground" / f"telemetry_{device_id}.npz"
     if npz.exists():
         d = np.load(npz)
@@ -262,6 +292,25 @@ windows scored {s["windows_scored"]}   failed {s["windows_failed"]} {s["failed_r
 p99 {f(s["round_trip_ms_p99"])} ms
 β applied on the device (window end → its tick) p50 {f(s["apply_ms_p50"])} ms, \
 p99 {f(s["apply_ms_p99"])} ms   best β so far {f(s["best_beta"])}""")
+    if s.get("fleet"):
+        print()
+        print(
+            table(
+                ["device", "received", "gaps", "scored", "failed", "RTT p99 (ms)", "best β"],
+                [
+                    [
+                        d["device_id"],
+                        d["samples_received"],
+                        d["gaps"],
+                        d["windows_scored"],
+                        d["windows_failed"],
+                        d["round_trip_ms_p99"],
+                        d["best_beta"],
+                    ]
+                    for d in s["fleet"]
+                ],
+            )
+        )
     if s["terrains"]:
         print()
         print(

@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or "default endpoints"
     print(
         f"negdamp ground {cfg.station_id}: tuning {cfg.devices!r} for user {cfg.user_id}, "
-        f"zenoh {cfg.zenoh.mode.value} on {where}",
+        f"zenoh {cfg.zenoh.mode_name} on {where}",
         file=sys.stderr,
         flush=True,
     )
@@ -116,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     gc.collect()
     gc.freeze()
     t0 = time.monotonic()
+    cpu0 = time.process_time()
     every = 1.0 if sys.stderr.isatty() else 5.0
     next_print = t0 + every
     try:
@@ -131,6 +132,9 @@ def run(args: argparse.Namespace) -> int:
         station.poll()
     finally:
         summary = station.summary()
+        wall = time.monotonic() - t0
+        summary["wall_s"] = wall
+        summary["cpu_pct"] = 100.0 * (time.process_time() - cpu0) / max(wall, 1e-9)
         station.save_telemetry()
         station.close()
         if viewer is not None:

@@ -196,7 +196,8 @@ class ZenohMode(StrEnum):
 class ZenohConfig(_Config, frozen=True):
     """How a process joins the Zenoh network (explicit endpoints; multicast scouting off)."""
 
-    mode: ZenohMode = ZenohMode.PEER
+    mode: ZenohMode | None = None
+    """peer when unset — or, with ``config_file``, whatever that file says."""
     listen: list[Endpoint] = msgspec.field(default_factory=list)
     connect: list[Endpoint] = msgspec.field(default_factory=list)
     multicast_scouting: bool = False
@@ -204,6 +205,12 @@ class ZenohConfig(_Config, frozen=True):
     the network is discovered by accident."""
     config_file: str | None = None
     """A full Zenoh JSON5 configuration (TLS, authentication, ACL), applied first."""
+
+    @property
+    def mode_name(self) -> str:
+        if self.mode is not None:
+            return self.mode.value
+        return "(as configured)" if self.config_file else ZenohMode.PEER.value
 
 
 class Fallback(StrEnum):

@@ -32,7 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_toml(args.config, RouterConfig) if args.config else RouterConfig()
+    if args.config:
+        cfg = load_toml(args.config, RouterConfig)
+    elif args.zenoh_config:
+        # The JSON5 file says where to listen (and how: TLS, authentication, access control).
+        cfg = RouterConfig(zenoh=ZenohConfig(mode=ZenohMode.ROUTER))
+    else:
+        cfg = RouterConfig()
     if args.zenoh_mode and args.zenoh_mode != "router":
         raise NegdampError("negdamp router always runs in router mode")
     zcfg = zenoh_from_args(msgspec.structs.replace(cfg.zenoh, mode=ZenohMode.ROUTER), args)

@@ -10,7 +10,7 @@ from typing import Any
 import msgspec
 import zenoh
 
-from shared.config import ZenohConfig, convert
+from shared.config import ZenohConfig, ZenohMode, convert
 from shared.errors import NegdampError
 
 
@@ -26,7 +26,9 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
             raise NegdampError(f"Zenoh configuration {path}: {exc}") from None
     else:
         zc = zenoh.Config()
-    zc.insert_json5("mode", json.dumps(cfg.mode.value))
+    # With a file, its mode and endpoints stand unless set here (command line or TOML).
+    if cfg.mode is not None or not cfg.config_file:
+        zc.insert_json5("mode", json.dumps((cfg.mode or ZenohMode.PEER).value))
     if cfg.listen:
         zc.insert_json5("listen/endpoints", json.dumps(cfg.listen))
     if cfg.connect:
@@ -42,7 +44,7 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
     except zenoh.ZError as exc:
         where = ", ".join(cfg.listen + cfg.connect) or "default endpoints"
         raise NegdampError(
-            f"cannot open a Zenoh {cfg.mode.value} session on {where}: {exc}"
+            f"cannot open a Zenoh {cfg.mode_name} session on {where}: {exc}"
         ) from None
 
 
