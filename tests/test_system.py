@@ -539,3 +539,43 @@ def test_operator_stop_and_resume_from_the_command_line(tmp_path: Path) -> None:
     )
     assert proc.returncode != 0
     assert "Traceback" not in proc.stderr
+
+
+def test_one_station_tunes_a_fleet_each_device_with_its_own_study(tmp_path: Path) -> None:
+    proc = negdamp(
+        "demo",
+        "--devices",
+        "3",
+        "--duration",
+        "20",
+        "--rerun",
+        "off",
+        "--out",
+        str(tmp_path / "d"),
+        "--json",
+        str(tmp_path / "s.json"),
+        timeout=180,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    fleet = {d["device_id"]: d for d in s["fleet"]}
+    assert set(fleet) == {"exo1", "exo2", "exo3"}
+    for d in fleet.values():
+        assert d["samples_received"] == d["samples_sent"] > 9000
+        assert d["gaps"] == 0
+        assert d["windows_scored"] >= 4, d
+        assert d["commands_accepted"] >= d["windows_scored"]
+    g = json.loads((tmp_path / "d" / "ground" / "summary.json").read_text())["devices"]
+    studies = {dev: g[dev]["study"] for dev in fleet}
+    assert len(set(studies.values())) == 3  # one study per (device, user)
+    assert all(dev in name for dev, name in studies.items())
+    # The recorder has each device's own channels.
+    with (tmp_path / "d" / "ground" / "recording.mcap").open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    topics = {ch.topic for ch in summary.channels.values()}
+    for dev in fleet:
+        assert {f"negdamp/{dev}/telemetry", f"negdamp/{dev}/status", f"negdamp/{dev}/cmd/beta"} <= (
+            topics
+        )
+    assert "exo3" in proc.stdout  # the fleet table
