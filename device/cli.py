@@ -47,6 +47,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, help="seconds to run (default: until stopped)")
     parser.add_argument("--summary", metavar="PATH", help="write a summary JSON at exit")
     parser.add_argument(
+        "--mlock",
+        action="store_true",
+        help="lock the process's memory (mlockall): no page fault can stall the loop; costs "
+        "start-up time (the first β applies ~50 ms later here)",
+    )
+    parser.add_argument(
         "--count",
         type=int,
         default=1,
@@ -125,7 +131,9 @@ def run_cmd(args: argparse.Namespace) -> int:
         cores.append(DeviceCore(dcfg, backend, link, clock.now()))
     timer = LoopTimer(1.0 / cfg.controller.loop_hz, clock=clock)
     cpu0 = cpu_seconds()
-    where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or "default endpoints"
+    where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or (
+        f"the endpoints of {cfg.zenoh.config_file}" if cfg.zenoh.config_file else "defaults"
+    )
     what = backends[0].metadata().description if args.count == 1 else f"{args.count} devices"
     print(
         f"negdamp device {ids[0] if args.count == 1 else ', '.join(ids)}: {what}; "
@@ -140,10 +148,7 @@ def run_cmd(args: argparse.Namespace) -> int:
     if args.realtime != "off":
         why_not = set_realtime(REALTIME_PRIORITY)
         if why_not is None:
-            unlocked = lock_memory()
-            realtime = f"SCHED_FIFO {REALTIME_PRIORITY}" + (
-                f", memory not locked: {unlocked}" if unlocked else ", memory locked"
-            )
+            realtime = f"SCHED_FIFO {REALTIME_PRIORITY}"
         elif args.realtime == "on":
             for link in links:
                 link.close()
@@ -154,6 +159,11 @@ def run_cmd(args: argparse.Namespace) -> int:
             print(
                 f"negdamp device: warning: {why_not}; the loop runs unprioritised", file=sys.stderr
             )
+    if args.mlock:
+        unlocked = lock_memory()
+        realtime += f"; memory not locked: {unlocked}" if unlocked else "; memory locked"
+        if unlocked:
+            print(f"negdamp device: warning: {unlocked}", file=sys.stderr)
     for core in cores:
         core.event(
             "info",

@@ -104,7 +104,9 @@ def run(args: argparse.Namespace) -> int:
     station = Station(
         cfg, session, study_dir=study_dir, out_dir=out, observe=args.observe, viewer=viewer
     )
-    where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or "default endpoints"
+    where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or (
+        f"the endpoints of {cfg.zenoh.config_file}" if cfg.zenoh.config_file else "defaults"
+    )
     print(
         f"negdamp ground {cfg.station_id}: tuning {cfg.devices!r} for user {cfg.user_id}, "
         f"zenoh {cfg.zenoh.mode_name} on {where}",

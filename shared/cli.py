@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "device": ("device.cli", "the device: 500 Hz loop, simulated or hardware backend, over Zenoh"),
     "ground": ("ground_station.cli_ground", "the ground station: windows, tuner, β commands"),
     "router": ("shared.router", "a Zenoh router for multi-host setups"),
+    "deploy": ("shared.deploy", "write a lab's Zenoh configurations: TLS, mTLS, passwords, ACL"),
     "command": ("shared.command", "send a device a mode command: stop, transparent, …"),
     "record": ("ground_station.cli_record", "record negdamp/** to a crash-safe MCAP file"),
     "recover": ("ground_station.cli_recover", "turn a truncated recording into a valid one"),

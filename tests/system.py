@@ -114,8 +114,12 @@ def wait_listening(port: int, timeout_s: float = 20.0) -> None:
 class Observer:
     """A test's own Zenoh session that watches one device's status and telemetry."""
 
-    def __init__(self, connect: str, device_id: str = "exo1") -> None:
-        self.session = open_session(ZenohConfig(connect=[connect]))
+    def __init__(
+        self, connect: str | None, device_id: str = "exo1", config_file: str | None = None
+    ) -> None:
+        self.session = open_session(
+            ZenohConfig(connect=[connect] if connect else [], config_file=config_file)
+        )
         self.device_id = device_id
         self._status = self.session.declare_subscriber(
             keys.status(device_id), zenoh.handlers.RingChannel(10000)

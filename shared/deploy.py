@@ -1,0 +1,328 @@
+"""``negdamp deploy``: the Zenoh configurations of a lab — a router with TLS, mutual
+authentication (mTLS), user/password and access control, and one client configuration per ground
+station and per device (deploy/README.md, step by step).
+
+Access control (Zenoh 1.10, ``default_permission: deny``; every message type and direction is
+granted explicitly, since Zenoh checks each one separately and denies *silently*):
+
+- a ground station may put β and mode commands (``negdamp/*/cmd/**``) and tuner windows
+  (``negdamp/*/tuner/**``), and hold its liveliness token (``negdamp/_station/<id>/alive``);
+- a device may put only its own telemetry, status and events, hold only its own token, and answer
+  queries on its own ``config``;
+- every authenticated identity may subscribe to, query and receive everything under ``negdamp/**``;
+- with ``--link-to``, a router of another site (certificate CN ``router``) is trusted to carry
+  everything under ``negdamp/**``; each router enforces the rules on its own clients.
+
+A subject is an identity's certificate common name *and* its user name (Zenoh ANDs the two): a
+stolen password alone, or a certificate alone, gets nothing. Certificates come from
+``deploy/certs/make_certs.sh``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import secrets
+import sys
+from pathlib import Path
+from typing import Any
+
+from shared.errors import NegdampError
+from shared.keys import ROOT, STATION_SEGMENT, check_id
+
+CONNECT_TIMEOUT_MS = 10_000
+"""A client retries its router for this long at start (a device booting before the router)."""
+
+
+def _rule(rid: str, flows: list[str], messages: list[str], key_exprs: list[str]) -> dict[str, Any]:
+    return {
+        "id": rid,
+        "permission": "allow",
+        "flows": flows,
+        "messages": messages,
+        "key_exprs": key_exprs,
+    }
+
+
+def access_control(stations: list[str], devices: list[str], linked: bool) -> dict[str, Any]:
+    rules = [
+        _rule(
+            "read_in",
+            ["ingress"],
+            ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
+            [f"{ROOT}/**"],
+        ),
+        # Egress declarations too: a client sends a put only once it knows of a subscriber
+        # (write-side filtering), so without them nothing is delivered.
+        _rule(
+            "read_out",
+            ["egress"],
+            [
+                "put",
+                "delete",
+                "reply",
+                "liveliness_token",
+                "declare_subscriber",
+                "declare_queryable",
+                "declare_liveliness_subscriber",
+            ],
+            [f"{ROOT}/**"],
+        ),
+        _rule(
+            "station_put",
+            ["ingress"],
+            ["put", "delete"],
+            [f"{ROOT}/*/cmd/**", f"{ROOT}/*/tuner/**"],
+        ),
+    ]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for st in stations:
+        rules.append(
+            _rule(
+                f"alive_{st}",
+                ["ingress"],
+                ["liveliness_token"],
+                [f"{ROOT}/{STATION_SEGMENT}/{st}/alive"],
+            )
+        )
+        subjects.append({"id": f"station_{st}", "cert_common_names": [st], "usernames": [st]})
+        policies.append(
+            {
+                "id": f"policy_station_{st}",
+                "subjects": [f"station_{st}"],
+                "rules": ["read_in", "read_out", "station_put", f"alive_{st}"],
+            }
+        )
+    for dev in devices:
+        own = f"{ROOT}/{dev}"
+        rules += [
+            _rule(
+                f"put_{dev}",
+                ["ingress"],
+                ["put"],
+                [f"{own}/telemetry", f"{own}/status", f"{own}/events"],
+            ),
+            _rule(f"alive_{dev}", ["ingress"], ["liveliness_token"], [f"{own}/alive"]),
+            _rule(f"config_{dev}", ["ingress"], ["declare_queryable", "reply"], [f"{own}/config"]),
+            _rule(f"config_q_{dev}", ["egress"], ["query"], [f"{own}/config"]),
+        ]
+        subjects.append({"id": f"device_{dev}", "cert_common_names": [dev], "usernames": [dev]})
+        policies.append(
+            {
+                "id": f"policy_device_{dev}",
+                "subjects": [f"device_{dev}"],
+                "rules": [
+                    "read_in",
+                    "read_out",
+                    f"put_{dev}",
+                    f"alive_{dev}",
+                    f"config_{dev}",
+                    f"config_q_{dev}",
+                ],
+            }
+        )
+    if linked:
+        rules.append(
+            _rule(
+                "router_link",
+                ["ingress", "egress"],
+                [
+                    "put",
+                    "delete",
+                    "declare_subscriber",
+                    "query",
+                    "reply",
+                    "declare_queryable",
+                    "liveliness_token",
+                    "declare_liveliness_subscriber",
+                    "liveliness_query",
+                ],
+                [f"{ROOT}/**"],
+            )
+        )
+        # The connecting router presents no user name on its link: certificate only.
+        subjects.append({"id": "routers", "cert_common_names": ["router"]})
+        policies.append({"id": "policy_routers", "subjects": ["routers"], "rules": ["router_link"]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def _users(path: Path, names: list[str]) -> dict[str, str]:
+    """The user/password dictionary: kept if it exists (so that a second site's router shares
+    it), new names get a random password."""
+    users: dict[str, str] = {}
+    if path.exists():
+        for i, line in enumerate(path.read_text().splitlines(), start=1):
+            if line.strip():
+                name, sep, pw = line.partition(":")
+                if not sep or not pw:
+                    raise NegdampError(f"{path}: line {i} is not user:password")
+                users[name] = pw
+    for n in names:
+        users.setdefault(n, secrets.token_urlsafe(18))
+    return users
+
+
+def router_config(
+    certs: Path,
+    users_file: Path,
+    listen: str,
+    link_to: list[str],
+    stations: list[str],
+    devices: list[str],
+    router_password: str,
+) -> dict[str, Any]:
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [listen]},
+        "connect": {"endpoints": link_to, "timeout_ms": -1} if link_to else {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "tls": {
+                    "root_ca_certificate": str(certs / "ca.pem"),
+                    "listen_private_key": str(certs / "router.key"),
+                    "listen_certificate": str(certs / "router.pem"),
+                    "enable_mtls": True,
+                    "connect_private_key": str(certs / "router.key"),
+                    "connect_certificate": str(certs / "router.pem"),
+                    "verify_name_on_connect": True,
+                }
+            },
+            "auth": {
+                "usrpwd": {
+                    "user": "router",
+                    "password": router_password,
+                    "dictionary_file": str(users_file),
+                }
+            },
+        },
+        "access_control": access_control(stations, devices, bool(link_to)),
+    }
+
+
+def client_config(certs: Path, name: str, password: str, router: str) -> dict[str, Any]:
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [router], "timeout_ms": CONNECT_TIMEOUT_MS},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "tls": {
+                    "root_ca_certificate": str(certs / "ca.pem"),
+                    "connect_private_key": str(certs / f"{name}.key"),
+                    "connect_certificate": str(certs / f"{name}.pem"),
+                    "enable_mtls": True,
+                    "verify_name_on_connect": True,
+                }
+            },
+            "auth": {"usrpwd": {"user": name, "password": password}},
+        },
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="folder for the configurations")
+    parser.add_argument(
+        "--certs", required=True, help="the folder deploy/certs/make_certs.sh wrote"
+    )
+    parser.add_argument(
+        "--certs-on-host",
+        help="where the certificates will be on the machines (default: --certs, absolute)",
+    )
+    parser.add_argument(
+        "--router",
+        required=True,
+        metavar="ENDPOINT",
+        help="what clients connect to, e.g. tls/ground.lab:7447 (a name in the router's SAN)",
+    )
+    parser.add_argument("--listen", metavar="ENDPOINT", help="router listen endpoint")
+    parser.add_argument("--station", action="append", default=[], metavar="ID", required=True)
+    parser.add_argument("--device", action="append", default=[], metavar="ID", required=True)
+    parser.add_argument(
+        "--link-to",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="this router connects to another site's router (multi-site; repeatable)",
+    )
+    parser.add_argument(
+        "--router-name",
+        default="router",
+        help="file name of the router configuration (router → router.json5)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    for kind, ids in (("station", args.station), ("device", args.device)):
+        for i in ids:
+            check_id(kind, i)
+            if i in ("router", "ca"):
+                raise NegdampError(f"{kind} id {i!r} is reserved (a certificate file name)")
+    if set(args.station) & set(args.device):
+        raise NegdampError("a station and a device cannot share an id")
+    proto, _, hostport = args.router.partition("/")
+    host, _, port = hostport.rpartition(":")
+    if proto != "tls" or not host or not port.isdigit():
+        raise NegdampError(f"--router must be tls/HOST:PORT, got {args.router!r}")
+    certs = Path(args.certs)
+    missing = [
+        n
+        for n in ["ca", "router", *args.station, *args.device]
+        if not (certs / f"{n}.pem").is_file() or (n != "ca" and not (certs / f"{n}.key").is_file())
+    ]
+    if missing:
+        raise NegdampError(
+            f"{certs}: no certificate for {', '.join(missing)} (deploy/certs/make_certs.sh)"
+        )
+    on_host = Path(args.certs_on_host) if args.certs_on_host else certs.resolve()
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise NegdampError(f"cannot create {out}: {exc.strerror}") from None
+    users_path = out / "users.txt"
+    users = _users(users_path, ["router", *args.station, *args.device])
+    users_path.write_text("".join(f"{u}:{p}\n" for u, p in users.items()))
+    users_path.chmod(0o600)
+    listen = args.listen or f"tls/0.0.0.0:{port}"
+    files = {
+        f"{args.router_name}.json5": router_config(
+            on_host,
+            # On the router host users.txt sits beside the certificates.
+            on_host / "users.txt" if args.certs_on_host else users_path.resolve(),
+            listen,
+            args.link_to,
+            args.station,
+            args.device,
+            users["router"],
+        )
+    }
+    for name in [*args.station, *args.device]:
+        kind = "station" if name in args.station else "device"
+        files[f"{kind}-{name}.json5"] = client_config(on_host, name, users[name], args.router)
+    import zenoh  # noqa: PLC0415 (validate what we write: Zenoh's own parser)
+
+    for fname, cfg in files.items():
+        text = json.dumps(cfg, indent=2) + "\n"
+        try:
+            zenoh.Config.from_json5(text)
+        except zenoh.ZError as exc:  # a bug here, not the user's: say so plainly
+            raise NegdampError(
+                f"generated {fname} is not a valid Zenoh configuration: {exc}"
+            ) from None
+        path = out / fname
+        path.write_text(text)
+        path.chmod(0o600)  # passwords inside
+    print(
+        f"negdamp deploy: {', '.join(files)} and users.txt in {out} (router listens on {listen}; "
+        f"clients connect to {args.router})",
+        file=sys.stderr,
+    )
+    return 0
