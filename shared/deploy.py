@@ -10,8 +10,8 @@ granted explicitly, since Zenoh checks each one separately and denies *silently*
 - a device may put only its own telemetry, status and events, hold only its own token, and answer
   queries on its own ``config``;
 - every authenticated identity may subscribe to, query and receive everything under ``negdamp/**``;
-- with ``--link-to``, a router of another site (certificate CN ``router``) is trusted to carry
-  everything under ``negdamp/**``; each router enforces the rules on its own clients.
+- another router of the lab (certificate CN ``router``: multi-site, ``--link-to``) is trusted to
+  carry everything under ``negdamp/**``; each router enforces the rules on its own clients.
 
 A subject is an identity's certificate common name *and* its user name (Zenoh ANDs the two): a
 stolen password alone, or a certificate alone, gets nothing. Certificates come from
@@ -44,7 +44,7 @@ def _rule(rid: str, flows: list[str], messages: list[str], key_exprs: list[str])
     }
 
 
-def access_control(stations: list[str], devices: list[str], linked: bool) -> dict[str, Any]:
+def access_control(stations: list[str], devices: list[str]) -> dict[str, Any]:
     rules = [
         _rule(
             "read_in",
@@ -122,28 +122,28 @@ def access_control(stations: list[str], devices: list[str], linked: bool) -> dic
                 ],
             }
         )
-    if linked:
-        rules.append(
-            _rule(
-                "router_link",
-                ["ingress", "egress"],
-                [
-                    "put",
-                    "delete",
-                    "declare_subscriber",
-                    "query",
-                    "reply",
-                    "declare_queryable",
-                    "liveliness_token",
-                    "declare_liveliness_subscriber",
-                    "liveliness_query",
-                ],
-                [f"{ROOT}/**"],
-            )
+    # Every router trusts the lab's other routers (multi-site, --link-to), by certificate.
+    rules.append(
+        _rule(
+            "router_link",
+            ["ingress", "egress"],
+            [
+                "put",
+                "delete",
+                "declare_subscriber",
+                "query",
+                "reply",
+                "declare_queryable",
+                "liveliness_token",
+                "declare_liveliness_subscriber",
+                "liveliness_query",
+            ],
+            [f"{ROOT}/**"],
         )
-        # The connecting router presents no user name on its link: certificate only.
-        subjects.append({"id": "routers", "cert_common_names": ["router"]})
-        policies.append({"id": "policy_routers", "subjects": ["routers"], "rules": ["router_link"]})
+    )
+    # The connecting router presents no user name on its link: certificate only.
+    subjects.append({"id": "routers", "cert_common_names": ["router"]})
+    policies.append({"id": "policy_routers", "subjects": ["routers"], "rules": ["router_link"]})
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -203,7 +203,7 @@ def router_config(
                 }
             },
         },
-        "access_control": access_control(stations, devices, bool(link_to)),
+        "access_control": access_control(stations, devices),
     }
 
 
@@ -253,6 +253,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="this router connects to another site's router (multi-site; repeatable)",
     )
     parser.add_argument(
+        "--users",
+        metavar="FILE",
+        help="the user/password dictionary to use and extend (default OUT/users.txt); give a "
+        "site's routers the same one",
+    )
+    parser.add_argument(
         "--router-name",
         default="router",
         help="file name of the router configuration (router → router.json5)",
@@ -287,7 +293,7 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise NegdampError(f"cannot create {out}: {exc.strerror}") from None
-    users_path = out / "users.txt"
+    users_path = Path(args.users) if args.users else out / "users.txt"
     users = _users(users_path, ["router", *args.station, *args.device])
     users_path.write_text("".join(f"{u}:{p}\n" for u, p in users.items()))
     users_path.chmod(0o600)

@@ -279,3 +279,78 @@ def test_only_the_ground_station_identity_can_command_a_device(
         finally:
             rogue.close()
             obs.close()
+
+
+@pytest.mark.slow
+def test_two_sites_linked_routers_carry_tuning_across(lab: dict[str, Path], tmp_path: Path) -> None:
+    # Site A: the ground station's router; site B: the device's, linked to A over TLS.
+    certs = lab["dir"] / "certs"
+    pa, pb = free_port(), free_port()
+    users = tmp_path / "users.txt"
+    for site, port, extra in (("a", pa, []), ("b", pb, ["--link-to", f"tls/127.0.0.1:{pa}"])):
+        proc = negdamp(
+            "deploy",
+            "--out",
+            str(tmp_path / site),
+            "--certs",
+            str(certs),
+            "--users",
+            str(users),
+            "--router",
+            f"tls/127.0.0.1:{port}",
+            "--listen",
+            f"tls/127.0.0.1:{port}",
+            "--station",
+            "station-1",
+            "--device",
+            "exo1",
+            *extra,
+        )
+        assert proc.returncode == 0, proc.stderr
+    with processes() as procs:
+        for site, port in (("a", pa), ("b", pb)):
+            procs.append(
+                Proc(
+                    ["router", "--zenoh-config", str(tmp_path / site / "router.json5")],
+                    tmp_path / f"router-{site}.log",
+                )
+            )
+            wait_listening(port)
+        procs.append(
+            Proc(
+                [
+                    "ground",
+                    "--zenoh-config",
+                    str(tmp_path / "a" / "station-station-1.json5"),
+                    "--study-dir",
+                    str(tmp_path / "s"),
+                    "--rerun",
+                    "off",
+                    "--no-record",
+                    "--quiet",
+                    "--out",
+                    str(tmp_path / "g"),
+                ],
+                tmp_path / "ground.log",
+            )
+        )
+        device = Proc(
+            [
+                "device",
+                "--zenoh-config",
+                str(tmp_path / "b" / "device-exo1.json5"),
+                "--duration",
+                "20",
+                "--summary",
+                str(tmp_path / "device.json"),
+            ],
+            tmp_path / "device.log",
+        )
+        procs.append(device)
+        wait_for("the device's end", lambda: not device.alive() or None, 90.0, 0.2)
+    dev = json.loads((tmp_path / "device.json").read_text())
+    assert dev["commands_accepted"] >= 3, device.output()
+    windows = [
+        json.loads(line) for line in (tmp_path / "g" / "windows.jsonl").read_text().splitlines()
+    ]
+    assert sum(w["state"] == "scored" for w in windows) >= 3
