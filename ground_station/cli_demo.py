@@ -62,6 +62,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--course", metavar="FILE.toml", help="course (default: the 90 s route)")
     parser.add_argument("--subject", metavar="FILE.toml", help="simulated subject")
     parser.add_argument("--endpoint", help="loopback endpoint, default tcp/127.0.0.1:<free port>")
+    parser.add_argument(
+        "--router",
+        action="store_true",
+        help="through a Zenoh router: it listens on the endpoint, device and station are clients",
+    )
+    parser.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a Zenoh JSON5 configuration for every process (e.g. deploy/zenoh/lowlatency.json5)",
+    )
     parser.add_argument("--out", help="output folder (default runs/demo-<timestamp>)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -80,6 +90,18 @@ def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
         return subprocess.Popen(
             [sys.executable, "-m", "shared.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=env
         )
+
+
+def _wait_log(log: Path, text: str, timeout_s: float, proc: subprocess.Popen[bytes]) -> None:
+    """Until a child has printed ``text`` (its start-up line) — a client opens no port."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise NegdampError(f"the ground station exited early (code {proc.returncode})")
+        if log.exists() and text in log.read_text(errors="replace"):
+            return
+        time.sleep(0.05)
+    raise NegdampError(f"the ground station did not start within {timeout_s} s: see {log}")
 
 
 def _stop(proc: subprocess.Popen[bytes], timeout_s: float) -> int:
@@ -123,17 +145,24 @@ def run(args: argparse.Namespace) -> int:
     host, _, port = addr.rpartition(":")
     if proto != "tcp" or host not in {"127.0.0.1", "localhost"} or not port.isdigit():
         raise NegdampError(f"--endpoint must be tcp/127.0.0.1:PORT (loopback), got {endpoint!r}")
+    zargs = ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
+    client = ["--zenoh-mode", "client", "--connect", endpoint]
     print(
-        f"negdamp demo: device ⇄ ground station over Zenoh on {endpoint}; "
+        f"negdamp demo: device ⇄ {'router ⇄ ' if args.router else ''}ground station over Zenoh "
+        f"on {endpoint}; "
         f"{duration:g} s of course {course.name!r}; output in {out}",
         flush=True,
     )
     (out / "ground").mkdir(exist_ok=True)
+    router: subprocess.Popen[bytes] | None = None
+    if args.router:
+        router = _spawn(["router", "--listen", endpoint, *zargs], out / "router.log")
+        wait_listening(host, int(port), 20.0, router, "the router")
     ground = _spawn(
         [
             "ground",
-            "--listen",
-            endpoint,
+            *(client if args.router else ["--listen", endpoint]),
+            *zargs,
             "--out",
             str(out / "ground"),
             "--study-dir",
@@ -146,13 +175,16 @@ def run(args: argparse.Namespace) -> int:
     )
     device: subprocess.Popen[bytes] | None = None
     try:
-        wait_listening(host, int(port), 20.0, ground)
+        if router is None:
+            wait_listening(host, int(port), 20.0, ground)
+        else:
+            _wait_log(out / "ground.log", "negdamp ground", 20.0, ground)
         if view.mode is live.Mode.SERVE:
             print(f"Rerun web viewer: {live.web_url(view)}", flush=True)
         dev_args = [
             "device",
-            "--connect",
-            endpoint,
+            *(client if args.router else ["--connect", endpoint]),
+            *zargs,
             "--duration",
             str(duration),
             "--seed",
@@ -174,6 +206,8 @@ def run(args: argparse.Namespace) -> int:
         if device is not None:
             _stop(device, 10.0)
         _stop(ground, 20.0)
+        if router is not None:
+            _stop(router, 10.0)
     if device.returncode != 0:
         raise NegdampError(f"the device exited with code {device.returncode}: see {out}/device.log")
     summary = build_summary(out, endpoint, wall)

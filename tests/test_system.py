@@ -579,3 +579,33 @@ def test_one_station_tunes_a_fleet_each_device_with_its_own_study(tmp_path: Path
             topics
         )
     assert "exo3" in proc.stdout  # the fleet table
+
+
+def test_the_demo_through_a_router_in_client_mode_works_as_in_peer_mode(tmp_path: Path) -> None:
+    runs = {}
+    for how, extra in (("peer", []), ("router", ["--router"])):
+        proc = negdamp(
+            "demo",
+            "--duration",
+            "16",
+            "--rerun",
+            "off",
+            "--out",
+            str(tmp_path / how),
+            "--json",
+            str(tmp_path / f"{how}.json"),
+            *extra,
+            timeout=180,
+        )
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        runs[how] = json.loads((tmp_path / f"{how}.json").read_text())
+    for how, s in runs.items():
+        assert s["samples_received"] == s["samples_sent"] == s["ticks"], how
+        assert s["telemetry_gaps"] == 0, how
+        assert s["windows_scored"] >= 4, (how, s)
+        assert s["round_trip_ms_max"] <= 100.0, (how, s)
+        assert s["commands_rejected"] == {}, how
+    # The router really carried it: its log shows it listened, and the clients connected to it.
+    assert "negdamp router: listening on" in (tmp_path / "router" / "router.log").read_text()
+    assert "zenoh client" in (tmp_path / "router" / "device.log").read_text()
+    assert abs(runs["router"]["windows_scored"] - runs["peer"]["windows_scored"]) <= 1
