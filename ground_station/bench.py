@@ -433,6 +433,85 @@ def _session_batches(seconds: float) -> list[bytes]:
     return [protocol.TELEMETRY.encode(b) for b in batches_from_run(log)]
 
 
+LIVE_RECORD_SECONDS = 30.0
+
+
+_BARE_SUBSCRIBER = """
+import sys, time, zenoh
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"peer"')
+cfg.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
+cfg.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(cfg)
+n = [0]
+sub = s.declare_subscriber("negdamp/**", lambda x: n.__setitem__(0, n[0] + 1))
+t0, c0 = time.monotonic(), time.process_time()
+time.sleep(float(sys.argv[2]))
+pct = 100.0 * (time.process_time() - c0) / (time.monotonic() - t0)
+sub.undeclare()
+s.close()
+print(pct, n[0])
+"""
+
+
+def _live_recorder_cpu() -> tuple[float, float]:
+    """``negdamp record`` as its own process, recording a 500 Hz device over loopback Zenoh for
+    30 s: the CPU of the recorder process (its session, Zenoh's delivery, the writing); then,
+    beside the same device, a bare Zenoh session that only counts the same messages (10 s)."""
+    from ground_station.cli_demo import free_port, wait_listening  # noqa: PLC0415
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with tempfile.TemporaryDirectory(prefix="negdamp-bench-") as tmp:
+        cmd = [sys.executable, "-m", "shared.cli"]
+        device = subprocess.Popen(
+            [*cmd, "device", "--listen", endpoint, "--duration", str(LIVE_RECORD_SECONDS + 10)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            wait_listening("127.0.0.1", port, 30.0, device, "the device")
+            rec = subprocess.run(
+                [
+                    *cmd,
+                    "record",
+                    "--connect",
+                    endpoint,
+                    "-o",
+                    f"{tmp}/r.mcap",
+                    "--duration",
+                    str(LIVE_RECORD_SECONDS),
+                    "--json",
+                    f"{tmp}/r.json",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=LIVE_RECORD_SECONDS + 60,
+                check=False,
+            )
+            if rec.returncode != 0:
+                raise NegdampError(f"negdamp record failed: {rec.stderr.strip()[-300:]}")
+            cpu: float = json.loads(Path(f"{tmp}/r.json").read_text())["cpu_pct"]
+            bare = subprocess.run(
+                [sys.executable, "-c", _BARE_SUBSCRIBER, endpoint, "8"],
+                capture_output=True,
+                text=True,
+                timeout=60,
+                check=False,
+            )
+            if bare.returncode != 0:
+                raise NegdampError(f"bare subscriber failed: {bare.stderr.strip()[-300:]}")
+            bare_cpu = float(bare.stdout.split()[0])
+        finally:
+            device.send_signal(2)
+            try:
+                device.wait(20)
+            except subprocess.TimeoutExpired:
+                device.kill()
+                device.wait()
+    return cpu, bare_cpu
+
+
 def bench_recording(repeats: int) -> list[BenchResult]:
     """Recorder cost per second of 500 Hz telemetry (writing only: the sink), file size per
     minute, and reading a 10-minute recording back into ``analyze``."""
@@ -469,7 +548,19 @@ def bench_recording(repeats: int) -> list[BenchResult]:
         recs = load(ten)
         analyze_device(recs["exo1"], 65.8, Path(tmp))
         analyze_s = time.perf_counter() - t0
+    live, bare = _live_recorder_cpu()
     return [
+        BenchResult(
+            name="recorder process CPU, live at 500 Hz (negdamp record beside a device)",
+            value=live,
+            unit="% of a core",
+            baseline="a bare Zenoh session counting the same messages",
+            baseline_value=bare,
+            ratio=None,
+            target="≤ 3 %",
+            ok=live <= 3.0,
+            repeats=1,
+        ),
         BenchResult(
             name="recorder CPU at 500 Hz (MCAP writing)",
             value=cpu_pct,

@@ -166,7 +166,7 @@ class Recorder:
         while not self._stop.is_set():
             sample = sub.try_recv()
             if sample is None:
-                time.sleep(0.002)
+                time.sleep(0.01)  # 100 wake-ups a second; the ring holds 100 000
             else:
                 self._write(sample)
         while (sample := sub.try_recv()) is not None:
