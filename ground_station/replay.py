@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import gc
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import msgspec
@@ -17,7 +17,7 @@ from ground_station import metrics
 from ground_station.live import LiveView
 from ground_station.recorder import _KINDS as CODECS
 from ground_station.recorder import kind_of
-from ground_station.recording import iter_messages
+from ground_station.recording import Recorded, iter_messages
 from shared import protocol
 from shared.config import ControllerConfig
 from shared.errors import NegdampError
@@ -96,6 +96,23 @@ def resimulate(
     )
 
 
+def _in_range(
+    path: Path, start_s: float | None, end_s: float | None
+) -> Iterator[tuple[float, Recorded]]:
+    """The recording's messages with their receive time relative to the first, within
+    ``[start_s, end_s]`` seconds."""
+    t0_log: int | None = None
+    for m in iter_messages(path):
+        if t0_log is None:
+            t0_log = m.log_time_ns
+        rel = (m.log_time_ns - t0_log) * 1e-9
+        if start_s is not None and rel < start_s:
+            continue
+        if end_s is not None and rel > end_s:
+            break
+        yield rel, m
+
+
 def to_zenoh(
     path: Path,
     session: zenoh.Session,
@@ -112,17 +129,7 @@ def to_zenoh(
     pubs: dict[str, zenoh.Publisher] = {}
     # Read (and decompress) the selected range first, so that no chunk boundary or garbage
     # collection lands between two messages that are due a millisecond apart.
-    selected: list[tuple[float, str, bytes]] = []
-    t0_log: int | None = None
-    for m in iter_messages(path):
-        if t0_log is None:
-            t0_log = m.log_time_ns
-        rel = (m.log_time_ns - t0_log) * 1e-9
-        if start_s is not None and rel < start_s:
-            continue
-        if end_s is not None and rel > end_s:
-            break
-        selected.append((rel, m.topic, m.data))
+    selected = [(rel, m.topic, m.data) for rel, m in _in_range(path, start_s, end_s)]
     # Every publisher before the first message: declaring one takes milliseconds, which would
     # land between two messages due 20 ms apart.
     for _, topic, _ in selected:
@@ -168,16 +175,8 @@ def to_rerun(
     blueprint (``ground_station.live``). ``speed`` 0 logs it all at once (saving an .rrd); 1 paces
     it as recorded, for watching. Returns the number of messages shown."""
     shown = 0
-    t0_log: int | None = None
     t0_wall = clock()
-    for m in iter_messages(path):
-        if t0_log is None:
-            t0_log = m.log_time_ns
-        rel = (m.log_time_ns - t0_log) * 1e-9
-        if start_s is not None and rel < start_s:
-            continue
-        if end_s is not None and rel > end_s:
-            break
+    for rel, m in _in_range(path, start_s, end_s):
         kind = kind_of(m.topic)
         if kind is None:
             continue
