@@ -20,6 +20,7 @@ from typing import Any
 
 import msgspec
 import zenoh
+import zenoh.ext as ze
 
 from shared import keys, protocol
 
@@ -31,6 +32,13 @@ COMMAND_QUEUE = 1024
 Command = tuple[str, bytes]
 """(``"beta"`` | ``"mode"``, raw payload)."""
 _NONE: tuple[Command, ...] = ()
+
+
+HISTORY_BATCHES = 1000
+"""Telemetry batches kept for recovery: 20 s at 50 batches/s — a 5 s outage, the reconnect and
+a wide margin (~2 MB of memory)."""
+HISTORY_EVENTS = 200
+HEARTBEAT_S = 0.5
 
 
 class ZenohLink:
@@ -58,12 +66,32 @@ class ZenohLink:
         self.dropped = 0
         self.publish_errors = 0
         cc = zenoh.CongestionControl.BLOCK
-        self._pubs = {
-            "telemetry": session.declare_publisher(
-                keys.telemetry(device_id), congestion_control=cc
+        # Telemetry and events survive outages (the paper's link is Wi-Fi): Zenoh's advanced
+        # publisher keeps the last HISTORY_BATCHES (20 s of telemetry) for the station's advanced
+        # subscriber to recover after a reconnect, with heartbeats so that a lost last sample is
+        # noticed too. Status is current state only: a plain publisher.
+        self._pubs: dict[str, zenoh.Publisher | ze.AdvancedPublisher] = {
+            "telemetry": ze.declare_advanced_publisher(
+                session,
+                keys.telemetry(device_id),
+                congestion_control=cc,
+                cache=ze.CacheConfig(max_samples=HISTORY_BATCHES),
+                sample_miss_detection=ze.MissDetectionConfig(
+                    heartbeat=HEARTBEAT_S, sporadic_heartbeat=None
+                ),
+                publisher_detection=True,
             ),
             "status": session.declare_publisher(keys.status(device_id), congestion_control=cc),
-            "events": session.declare_publisher(keys.events(device_id), congestion_control=cc),
+            "events": ze.declare_advanced_publisher(
+                session,
+                keys.events(device_id),
+                congestion_control=cc,
+                cache=ze.CacheConfig(max_samples=HISTORY_EVENTS),
+                sample_miss_detection=ze.MissDetectionConfig(
+                    heartbeat=HEARTBEAT_S, sporadic_heartbeat=None
+                ),
+                publisher_detection=True,
+            ),
         }
         self._codecs: dict[str, protocol.Codec[Any]] = {
             "telemetry": protocol.TELEMETRY,
@@ -166,4 +194,4 @@ class ZenohLink:
         self._queryable.undeclare()
         self._token.undeclare()
         for pub in self._pubs.values():
-            pub.undeclare()
+            pub.undeclare()  # type: ignore[no-untyped-call]

@@ -751,6 +751,36 @@ def bench_rerun(repeats: int) -> BenchResult:
     )
 
 
+FUZZ_CASES = 100_000
+
+
+def bench_fuzz(repeats: int) -> BenchResult:
+    """Every decoder on ≥ 100 000 generated inputs (and config loaders on a tenth as many): no
+    crash, no hang; each rejection counted by reason."""
+    try:
+        from ground_station import fuzz  # noqa: PLC0415 (hypothesis: the dev extras)
+    except ImportError as exc:
+        raise NegdampError(
+            f"the fuzz bench needs hypothesis (pip install -e '.[dev]'): {exc}"
+        ) from None
+    with tempfile.TemporaryDirectory(prefix="negdamp-fuzz-") as tmp:
+        out = fuzz.run(FUZZ_CASES, Path(tmp))
+    v = out["decoder_verdicts"]
+    return BenchResult(
+        name=(
+            f"fuzzing: {out['decoder_inputs']} decoder inputs, {out['config_inputs']} config files"
+        ),
+        value=out["seconds"],
+        unit="s",
+        baseline="verdicts: " + ", ".join(f"{k} {n}" for k, n in sorted(v.items())),
+        baseline_value=None,
+        ratio=None,
+        target="no crash, no hang; every rejection with a reason",
+        ok=out["decoder_inputs"] >= FUZZ_CASES,
+        repeats=1,
+    )
+
+
 BENCHMARKS: dict[str, Callable[[int], BenchResult | list[BenchResult]]] = {
     "controller": bench_controller,
     "course": bench_course,
@@ -760,6 +790,7 @@ BENCHMARKS: dict[str, Callable[[int], BenchResult | list[BenchResult]]] = {
     "recording": bench_recording,
     "rerun": bench_rerun,
     "fleet": bench_fleet,
+    "fuzz": bench_fuzz,
 }
 
 

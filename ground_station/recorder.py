@@ -16,6 +16,7 @@ thread drains, so a slow disk can only make it drop (counted), never slow the tu
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import threading
@@ -29,6 +30,7 @@ from mcap.writer import CompressionType, Writer
 
 from shared import keys, protocol
 from shared.errors import NegdampError
+from shared.transport import advanced_subscriber
 
 log = logging.getLogger("negdamp.recorder")
 
@@ -54,6 +56,11 @@ def kind_of(key: str) -> str | None:
         return None
     rest = key.split("/", 2)[2]
     return rest if rest in _KINDS else None
+
+
+_RECOVERED = ("/telemetry", "/events")
+QUEUE_SAMPLES = 200_000
+"""Bound on what waits to be written (about a minute of everything); beyond it the oldest go."""
 
 
 class McapSink:
@@ -141,41 +148,61 @@ class Recorder:
     ) -> None:
         self.sink = McapSink(path, metadata)
         self.clock_ns = clock_ns
-        self._sub = session.declare_subscriber(keys.ALL, zenoh.handlers.RingChannel(100_000))
+        # One queue in arrival order for every subscriber (a replay depends on commands and
+        # telemetry keeping their order). The callbacks only stamp and append.
+        self._queue: collections.deque[tuple[int, zenoh.Sample]] = collections.deque(
+            maxlen=QUEUE_SAMPLES
+        )
+        self._sub = session.declare_subscriber(keys.ALL, self._on_plain)
+        # Telemetry and events through Zenoh's advanced subscriber: what an outage held up is
+        # recovered from the device's cache and recorded too (the plain subscriber never sees
+        # recovered samples; it records everything else).
+        self._recovering = [
+            advanced_subscriber(session, keys.ALL_TELEMETRY, 0, self._on_sample),
+            advanced_subscriber(session, keys.ALL_EVENTS, 0, self._on_sample),
+        ]
         self._stop = threading.Event()
         self.error: str | None = None
         self.dropped = 0
         self._thread = threading.Thread(target=self._run, name="negdamp-recorder", daemon=True)
         self._thread.start()
 
-    def _write(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._queue.append((self.clock_ns(), sample))
+
+    def _on_plain(self, sample: zenoh.Sample) -> None:
+        if not str(sample.key_expr).endswith(_RECOVERED):  # those come through the others
+            self._queue.append((self.clock_ns(), sample))
+
+    def _write(self, received_ns: int, sample: zenoh.Sample) -> None:
         if self.error is not None:
             self.dropped += 1
             return
         payload = sample.payload.to_bytes()
         try:
-            self.sink.write(
-                str(sample.key_expr), payload, self.clock_ns(), _publish_time_ns(payload)
-            )
+            self.sink.write(str(sample.key_expr), payload, received_ns, _publish_time_ns(payload))
         except OSError as exc:  # disk full, device gone: stop recording, keep tuning
             self.error = f"recording to {self.sink.path} stopped: {exc.strerror or exc}"
             log.error("%s", self.error)
 
     def _run(self) -> None:
-        sub = self._sub
-        while not self._stop.is_set():
-            sample = sub.try_recv()
-            if sample is None:
-                time.sleep(0.01)  # 100 wake-ups a second; the ring holds 100 000
-            else:
-                self._write(sample)
-        while (sample := sub.try_recv()) is not None:
-            self._write(sample)
+        q = self._queue
+        while True:
+            stopping = self._stop.is_set()  # after the flag, one last full drain
+            if not q:
+                if stopping:
+                    return
+                time.sleep(0.01)  # 100 wake-ups a second
+                continue
+            while q:
+                self._write(*q.popleft())
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(10.0)
         self._sub.undeclare()
+        for sub in self._recovering:
+            sub.undeclare()
         try:
             self.sink.close()
         except OSError as exc:

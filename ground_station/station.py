@@ -33,9 +33,12 @@ from ground_station.tuner import Tuner
 from shared import keys, protocol
 from shared.config import StationConfig
 from shared.protocol import DeviceState, Reason, Rejected
+from shared.transport import advanced_subscriber
 
 log = logging.getLogger("negdamp.ground")
 
+OUTAGE_LATENESS_S = 0.5
+"""A batch this late was held up by an outage (live ones take ~1 ms)."""
 RESEND_S = 1.0
 """While waiting for the device to apply a β, re-send the command this often."""
 FIELDS = (
@@ -102,6 +105,10 @@ class DeviceTrack:
     lost_at: float | None = None
     store: dict[str, list[np.ndarray]] = field(default_factory=dict)
     window_count: int = 0
+    late_batches: int = 0
+    min_offset: float = float("inf")
+    """Least (station clock − device clock) seen: latency + the clocks' difference."""
+    """Batches that arrived more than OUTAGE_LATENESS_S after they were made (recovered)."""
 
 
 class Station:
@@ -136,9 +143,20 @@ class Station:
         self.rejected: dict[str, int] = {}
         self.fs = 500.0
         # Observing, commands and telemetry come through one subscriber, in the order sent.
-        self._telemetry = session.declare_subscriber(
-            keys.ALL if observe else keys.ALL_TELEMETRY, zenoh.handlers.RingChannel(20000)
-        )
+        # Tuning, telemetry comes through Zenoh's advanced subscriber: after an outage it
+        # recovers what the device's publisher cached (in order, each batch once), and reports
+        # what could not be recovered to the miss listener.
+        self.unrecovered: dict[str, int] = {}
+        """Telemetry batches Zenoh could not recover (beyond the device's cache), per device."""
+        self._miss_listener: Any = None
+        self._telemetry: Any
+        if observe:
+            self._telemetry = session.declare_subscriber(
+                keys.ALL, zenoh.handlers.RingChannel(20000)
+            )
+        else:
+            self._telemetry = advanced_subscriber(session, keys.ALL_TELEMETRY, 20000)
+            self._miss_listener = self._telemetry.sample_miss_listener(self._on_miss)
         self._status = session.declare_subscriber(keys.ALL_STATUS, zenoh.handlers.RingChannel(1000))
         self._events = session.declare_subscriber(keys.ALL_EVENTS, zenoh.handlers.RingChannel(1000))
         self._alive = session.liveliness().declare_subscriber(
@@ -279,6 +297,10 @@ class Station:
 
     # --- telemetry ---------------------------------------------------------------------------
 
+    def _on_miss(self, miss: Any) -> None:  # a Zenoh thread: count only
+        key = str(getattr(miss.source, "zid", miss.source))
+        self.unrecovered[key] = self.unrecovered.get(key, 0) + int(miss.nb)
+
     def _reject(self, reason: Reason) -> None:
         self.rejected[reason.value] = self.rejected.get(reason.value, 0) + 1
 
@@ -303,6 +325,16 @@ class Station:
         now = self.clock()
         tr = self._track(dev)
         gap = tr.last_seq and b.seq != tr.last_seq + 1
+        # Recovered after an outage (it arrives late, in order): complete for the recording, but
+        # a window that spans the outage saw no β feedback in time; it fails (paper §II-B: one
+        # uninterrupted window per trial).
+        # Lateness against the fastest arrival so far: the two monotonic clocks need not be
+        # comparable (other hosts), only steady. Observing (a replay) judges nothing.
+        offset = now - b.t_mono_s
+        tr.min_offset = min(tr.min_offset, offset)
+        late = not self.observe and offset - tr.min_offset > OUTAGE_LATENESS_S
+        if late:
+            tr.late_batches += 1
         if gap:
             tr.gaps += 1
             tr.missing_batches += max(0, b.seq - tr.last_seq - 1)
@@ -314,7 +346,7 @@ class Station:
             self.viewer.telemetry(b)
         if self.keep:
             self._store(tr, b)
-        self._advance_window(tr, b, now, bool(gap))
+        self._advance_window(tr, b, now, bool(gap), late)
 
     def _store(self, tr: DeviceTrack, b: protocol.TelemetryBatch) -> None:
         st = tr.store
@@ -325,7 +357,12 @@ class Station:
             st.setdefault("terrain", []).append(np.asarray(b.truth.terrain, dtype=np.int8))
 
     def _advance_window(
-        self, tr: DeviceTrack, b: protocol.TelemetryBatch, now: float, gap: bool
+        self,
+        tr: DeviceTrack,
+        b: protocol.TelemetryBatch,
+        now: float,
+        gap: bool,
+        late: bool = False,
     ) -> None:
         w = tr.window
         if w is None:
@@ -333,6 +370,9 @@ class Station:
         tcfg = self.cfg.tuner
         if gap and w.phase != "wait":
             self._finish(tr, objective=None, rom=None, jerk=None, reason="telemetry gap")
+            return
+        if late and w.phase != "wait":
+            self._finish(tr, objective=None, rom=None, jerk=None, reason="telemetry outage")
             return
         terrain = b.truth.terrain if b.truth is not None else None
         for i in range(len(b)):
@@ -496,6 +536,7 @@ class Station:
         out: dict[str, Any] = {
             "station_id": self.cfg.station_id,
             "rejected": self.rejected,
+            "unrecovered_batches": self.unrecovered,
             "devices": {},
         }
         for dev, tr in self.tracks.items():
@@ -505,6 +546,7 @@ class Station:
             out["devices"][dev] = {
                 "samples_received": tr.samples,
                 "batches_received": tr.batches,
+                "late_batches": tr.late_batches,
                 "gaps": tr.gaps,
                 "missing_batches": tr.missing_batches,
                 "windows_scored": tr.windows_scored,
@@ -546,6 +588,8 @@ class Station:
         return paths
 
     def close(self) -> None:
+        if self._miss_listener is not None:
+            self._miss_listener.undeclare()
         for sub in (self._telemetry, self._status, self._events, self._alive):
             sub.undeclare()
         for pub in self._pubs.values():

@@ -30,6 +30,9 @@ from typing import Any
 from shared.errors import NegdampError
 from shared.keys import ROOT, STATION_SEGMENT, check_id
 
+ADV = f"{ROOT}/**/@adv/**"
+"""Zenoh's advanced publisher/subscriber internals (caches, presence, heartbeats) live under
+``<key>/@adv/…``, which ``negdamp/**`` does not match."""
 CONNECT_TIMEOUT_MS = 10_000
 """A client retries its router for this long at start (a device booting before the router)."""
 
@@ -50,7 +53,7 @@ def access_control(stations: list[str], devices: list[str]) -> dict[str, Any]:
             "read_in",
             ["ingress"],
             ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
-            [f"{ROOT}/**"],
+            [f"{ROOT}/**", ADV],
         ),
         # Egress declarations too: a client sends a put only once it knows of a subscriber
         # (write-side filtering), so without them nothing is delivered.
@@ -66,8 +69,10 @@ def access_control(stations: list[str], devices: list[str]) -> dict[str, Any]:
                 "declare_queryable",
                 "declare_liveliness_subscriber",
             ],
-            [f"{ROOT}/**"],
+            [f"{ROOT}/**", ADV],
         ),
+        # Recovery: the advanced subscribers' queries reach the devices' caches.
+        _rule("adv_query_out", ["egress"], ["query"], [ADV]),
         _rule(
             "station_put",
             ["ingress"],
@@ -83,7 +88,8 @@ def access_control(stations: list[str], devices: list[str]) -> dict[str, Any]:
                 f"alive_{st}",
                 ["ingress"],
                 ["liveliness_token"],
-                [f"{ROOT}/{STATION_SEGMENT}/{st}/alive"],
+                # and the presence of its advanced subscribers (telemetry, events)
+                [f"{ROOT}/{STATION_SEGMENT}/{st}/alive", f"{ROOT}/*/*/@adv/sub/**"],
             )
         )
         subjects.append({"id": f"station_{st}", "cert_common_names": [st], "usernames": [st]})
@@ -91,7 +97,7 @@ def access_control(stations: list[str], devices: list[str]) -> dict[str, Any]:
             {
                 "id": f"policy_station_{st}",
                 "subjects": [f"station_{st}"],
-                "rules": ["read_in", "read_out", "station_put", f"alive_{st}"],
+                "rules": ["read_in", "read_out", "adv_query_out", "station_put", f"alive_{st}"],
             }
         )
     for dev in devices:
@@ -104,6 +110,14 @@ def access_control(stations: list[str], devices: list[str]) -> dict[str, Any]:
                 [f"{own}/telemetry", f"{own}/status", f"{own}/events"],
             ),
             _rule(f"alive_{dev}", ["ingress"], ["liveliness_token"], [f"{own}/alive"]),
+            # Its advanced publishers: the cache (a queryable and its replies), their presence
+            # token and heartbeats, all under <key>/@adv/pub/….
+            _rule(
+                f"cache_{dev}",
+                ["ingress"],
+                ["declare_queryable", "reply", "liveliness_token", "put"],
+                [f"{own}/telemetry/@adv/**", f"{own}/events/@adv/**"],
+            ),
             _rule(f"config_{dev}", ["ingress"], ["declare_queryable", "reply"], [f"{own}/config"]),
             _rule(f"config_q_{dev}", ["egress"], ["query"], [f"{own}/config"]),
         ]
@@ -115,8 +129,10 @@ def access_control(stations: list[str], devices: list[str]) -> dict[str, Any]:
                 "rules": [
                     "read_in",
                     "read_out",
+                    "adv_query_out",
                     f"put_{dev}",
                     f"alive_{dev}",
+                    f"cache_{dev}",
                     f"config_{dev}",
                     f"config_q_{dev}",
                 ],
@@ -210,7 +226,12 @@ def router_config(
 def client_config(certs: Path, name: str, password: str, router: str) -> dict[str, Any]:
     return {
         "mode": "client",
-        "connect": {"endpoints": [router], "timeout_ms": CONNECT_TIMEOUT_MS},
+        "connect": {
+            "endpoints": [router],
+            "timeout_ms": CONNECT_TIMEOUT_MS,
+            # After a drop, retry from 250 ms backing off to 1 s (the default: 1 s to 4 s).
+            "retry": {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2},
+        },
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
             "link": {

@@ -9,6 +9,7 @@ from typing import Any
 
 import msgspec
 import zenoh
+import zenoh.ext as ze
 
 from shared.config import ZenohConfig, ZenohMode, convert
 from shared.errors import NegdampError
@@ -81,3 +82,18 @@ def zenoh_from_args(base: ZenohConfig, args: argparse.Namespace) -> ZenohConfig:
         changes["config_file"] = args.zenoh_config
     data = msgspec.to_builtins(base) | changes
     return convert(data, ZenohConfig, source="command line")
+
+
+def advanced_subscriber(
+    session: zenoh.Session, key: str, capacity: int, callback: Any = None
+) -> Any:
+    """Zenoh's advanced subscriber into a ring channel: the history of publishers that appear
+    (or reappear after an outage) and recovery of missed samples, driven by their heartbeats."""
+    return ze.declare_advanced_subscriber(
+        session,
+        key,
+        callback if callback is not None else zenoh.handlers.RingChannel(capacity),
+        history=ze.HistoryConfig(detect_late_publishers=True),
+        recovery=ze.RecoveryConfig(heartbeat=True, periodic_queries=None),
+        subscriber_detection=True,
+    )

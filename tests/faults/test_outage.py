@@ -1,0 +1,72 @@
+"""A 5 s link outage mid-session: no telemetry sample is missing from the recording."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from shared import protocol
+from tests.faults.proxy import Proxy
+from tests.system import Proc, endpoint, free_port, processes, wait_for, wait_listening, windows
+
+pytestmark = pytest.mark.slow
+OUTAGE_S = 5.0
+
+
+def test_a_5_s_outage_mid_session_loses_no_telemetry(tmp_path: Path) -> None:
+    dev_port, proxy_port = free_port(), free_port()
+    proxy = Proxy(proxy_port, dev_port)
+    try:
+        with processes() as procs:
+            device = Proc(
+                ["device", "--listen", endpoint(dev_port), "--duration", "26",
+                 "--summary", str(tmp_path / "device.json")],
+                tmp_path / "device.log",
+            )  # fmt: skip
+            procs.append(device)
+            wait_listening(dev_port)
+            ground = Proc(
+                ["ground", "--connect", endpoint(proxy_port), "--out", str(tmp_path / "g"),
+                 "--study-dir", str(tmp_path / "s"), "--rerun", "off", "--quiet"],
+                tmp_path / "ground.log",
+            )  # fmt: skip
+            procs.append(ground)
+            # Mid-session: once the station has scored a window, the link goes for 5 s.
+            wait_for("a first window", lambda: windows(tmp_path / "g" / "windows.jsonl"), 40.0)
+            proxy.cut()
+            t_cut = time.monotonic()
+            time.sleep(OUTAGE_S)  # the outage itself is what is being tested: its length
+            proxy.restore()
+            wait_for("the device's end", lambda: not device.alive() or None, 60.0, 0.2)
+            assert ground.stop() == 0, ground.output()
+            outage_s = time.monotonic() - t_cut
+    finally:
+        proxy.close()
+    assert proxy.cuts >= 1
+    assert proxy.connections >= 2  # the station reconnected through the proxy
+    dev = json.loads((tmp_path / "device.json").read_text())
+    ticks: list[int] = []
+    with (tmp_path / "g" / "recording.mcap").open("rb") as f:
+        for _, _, msg in make_reader(f, validate_crcs=True).iter_messages(
+            topics=["negdamp/exo1/telemetry"]
+        ):
+            b = protocol.TELEMETRY.decode(msg.data)
+            ticks.extend(range(b.tick0, b.tick0 + len(b)))
+    assert outage_s >= OUTAGE_S
+    # Every sample from the station's first to the device's last, exactly once, in order.
+    assert ticks == list(range(ticks[0], dev["ticks"])), (len(ticks), ticks[0], dev["ticks"])
+    g = json.loads((tmp_path / "g" / "station_summary.json").read_text())
+    assert g["unrecovered_batches"] == {}
+    d = g["devices"]["exo1"]
+    assert d["gaps"] == 0
+    assert d["late_batches"] >= 100  # ~5 s of batches came late, recovered
+    # The window the outage cut short is failed, never scored; tuning resumed after it.
+    ws = windows(tmp_path / "g" / "windows.jsonl")
+    reasons = [w["reason"] for w in ws if w["state"] == "failed"]
+    assert any(r in ("telemetry outage", "device not assisting", "β changed in window")
+               for r in reasons), reasons  # fmt: skip
+    assert sum(w["state"] == "scored" for w in ws) >= 3
