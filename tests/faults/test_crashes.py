@@ -1,0 +1,86 @@
+"""Processes dying or freezing mid-session."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import negdamp
+from tests.system import Proc, endpoint, free_port, processes, wait_for, wait_listening, windows
+
+pytestmark = pytest.mark.slow
+
+
+def _station(tmp: Path, port: int) -> Proc:
+    return Proc(
+        ["ground", "--listen", endpoint(port), "--out", str(tmp / "g"), "--study-dir",
+         str(tmp / "s"), "--rerun", "off", "--quiet"],
+        tmp / "ground.log",
+    )  # fmt: skip
+
+
+def test_device_sigkill_station_marks_it_lost_within_1_s(tmp_path: Path) -> None:
+    port = free_port()
+    with processes() as procs:
+        ground = _station(tmp_path, port)
+        procs.append(ground)
+        wait_listening(port)
+        device = Proc(["device", "--connect", endpoint(port), "--duration", "60"],
+                      tmp_path / "device.log")  # fmt: skip
+        procs.append(device)
+        # Kill it while a window is open (the station has scored at least one before).
+        wait_for("a first window", lambda: windows(tmp_path / "g" / "windows.jsonl"), 40.0)
+        time.sleep(1.0)  # into the next window's collection (bounded, not a synchronisation)
+        t_kill = time.monotonic()
+        device.kill9()
+        lost = wait_for(
+            "the open window failed as 'device lost'",
+            lambda: [w for w in windows(tmp_path / "g" / "windows.jsonl")
+                     if w["reason"] == "device lost"],
+            10.0,
+        )  # fmt: skip
+        detect_s = lost[0]["t_mono_s"] - t_kill  # the station's clock: same host
+        assert ground.stop() == 0, ground.output()
+    assert detect_s <= 1.0, detect_s
+    # The recording stays readable (the station closed it) and holds the telemetry to the end.
+    proc = negdamp("analyze", str(tmp_path / "g" / "recording.mcap"), "--out", str(tmp_path / "a"),
+                   "--json", str(tmp_path / "a.json"))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((tmp_path / "a.json").read_text())["devices"][0]["samples"] > 1000
+    (tmp_path / "detect_s").write_text(f"{detect_s:.3f}\n")
+
+
+def test_station_frozen_3_s_sigstop_resumes_without_losing_telemetry(tmp_path: Path) -> None:
+    port = free_port()
+    with processes() as procs:
+        ground = _station(tmp_path, port)
+        procs.append(ground)
+        wait_listening(port)
+        device = Proc(
+            ["device", "--connect", endpoint(port), "--duration", "20",
+             "--summary", str(tmp_path / "device.json")],
+            tmp_path / "device.log",
+        )  # fmt: skip
+        procs.append(device)
+        wait_for("a first window", lambda: windows(tmp_path / "g" / "windows.jsonl"), 40.0)
+        os.kill(ground.pid, signal.SIGSTOP)
+        time.sleep(3.0)  # the freeze is what is being tested: its length
+        os.kill(ground.pid, signal.SIGCONT)
+        wait_for("the device's end", lambda: not device.alive() or None, 60.0, 0.2)
+        assert ground.stop() == 0, ground.output()
+    dev = json.loads((tmp_path / "device.json").read_text())
+    g = json.loads((tmp_path / "g" / "station_summary.json").read_text())
+    d = g["devices"]["exo1"]
+    # A 3 s freeze is shorter than Zenoh's lease: the session holds, Zenoh buffers; nothing is
+    # lost and the device's loop never noticed.
+    assert d["samples_received"] == dev["telemetry_samples"]
+    assert d["gaps"] == 0
+    assert dev["telemetry_dropped"] == 0
+    assert abs(dev["timing"]["mean_rate_hz"] - 500.0) < 2.5
+    ws = windows(tmp_path / "g" / "windows.jsonl")
+    assert sum(w["state"] == "scored" for w in ws) >= 3
