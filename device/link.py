@@ -41,6 +41,21 @@ HISTORY_EVENTS = 200
 HEARTBEAT_S = 0.5
 
 
+def _cached_publisher(session: zenoh.Session, key: str, history: int) -> ze.AdvancedPublisher:
+    """Zenoh's advanced publisher: the last ``history`` samples cached for subscribers to recover
+    after an outage, a heartbeat so that even a lost last sample is noticed."""
+    return ze.declare_advanced_publisher(
+        session,
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        cache=ze.CacheConfig(max_samples=history),
+        sample_miss_detection=ze.MissDetectionConfig(
+            heartbeat=HEARTBEAT_S, sporadic_heartbeat=None
+        ),
+        publisher_detection=True,
+    )
+
+
 class ZenohLink:
     """Everything the device says and hears over Zenoh."""
 
@@ -71,27 +86,9 @@ class ZenohLink:
         # subscriber to recover after a reconnect, with heartbeats so that a lost last sample is
         # noticed too. Status is current state only: a plain publisher.
         self._pubs: dict[str, zenoh.Publisher | ze.AdvancedPublisher] = {
-            "telemetry": ze.declare_advanced_publisher(
-                session,
-                keys.telemetry(device_id),
-                congestion_control=cc,
-                cache=ze.CacheConfig(max_samples=HISTORY_BATCHES),
-                sample_miss_detection=ze.MissDetectionConfig(
-                    heartbeat=HEARTBEAT_S, sporadic_heartbeat=None
-                ),
-                publisher_detection=True,
-            ),
+            "telemetry": _cached_publisher(session, keys.telemetry(device_id), HISTORY_BATCHES),
             "status": session.declare_publisher(keys.status(device_id), congestion_control=cc),
-            "events": ze.declare_advanced_publisher(
-                session,
-                keys.events(device_id),
-                congestion_control=cc,
-                cache=ze.CacheConfig(max_samples=HISTORY_EVENTS),
-                sample_miss_detection=ze.MissDetectionConfig(
-                    heartbeat=HEARTBEAT_S, sporadic_heartbeat=None
-                ),
-                publisher_detection=True,
-            ),
+            "events": _cached_publisher(session, keys.events(device_id), HISTORY_EVENTS),
         }
         self._codecs: dict[str, protocol.Codec[Any]] = {
             "telemetry": protocol.TELEMETRY,

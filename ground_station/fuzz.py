@@ -21,17 +21,12 @@ import msgspec
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from ground_station.recorder import _KINDS as KINDS
 from shared import config, protocol
 from shared.errors import ConfigError
 
-CODECS: dict[str, protocol.Codec[Any]] = {
-    "telemetry": protocol.TELEMETRY,
-    "status": protocol.STATUS,
-    "events": protocol.EVENT,
-    "cmd/beta": protocol.BETA_COMMAND,
-    "cmd/mode": protocol.MODE_COMMAND,
-    "tuner/window": protocol.TUNER_WINDOW,
-}
+CODECS: dict[str, protocol.Codec[Any]] = KINDS
+"""Every message kind the wire carries, by key suffix (the recorder's table)."""
 
 _loop = protocol.LoopStats(
     ticks=1,

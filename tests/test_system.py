@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import itertools
 import json
 import math
@@ -486,6 +487,11 @@ def test_replay_to_zenoh_keeps_the_recorded_timing(tmp_path: Path) -> None:
     lowlat = str(Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "lowlatency.json5")
     session = open_session(ZenohConfig(listen=[endpoint(port2)], config_file=lowlat))
     raw: list[tuple[float, bytes]] = []
+    # This test process is the receiver: after hundreds of tests its heap is large, and a full
+    # garbage collection triggered from the callback stalls it for milliseconds — its own
+    # pauses, not the replay's. No collections while measuring.
+    gc.collect()
+    gc.disable()
     sub = session.declare_subscriber(  # the callback only stamps and keeps the bytes
         "replayed/negdamp/exo1/telemetry",
         lambda s: raw.append((time.monotonic(), s.payload.to_bytes())),
@@ -509,6 +515,7 @@ def test_replay_to_zenoh_keeps_the_recorded_timing(tmp_path: Path) -> None:
         assert proc.returncode == 0, proc.stderr
         wait_for("every replayed batch", lambda: len(raw) >= len(recorded), 10.0)
     finally:
+        gc.enable()
         sub.undeclare()
         session.close()
     arrivals = [(t, protocol.TELEMETRY.decode(b).seq) for t, b in raw]
