@@ -376,7 +376,7 @@ def cpu_seconds() -> float:
 
 
 def run_loop(
-    core: DeviceCore | Sequence[DeviceCore],
+    cores: Sequence[DeviceCore],
     timer: LoopTimer,
     clock: Clock,
     *,
@@ -385,11 +385,10 @@ def run_loop(
 ) -> None:
     """The loop: wait for the deadline, do one tick, measure the work; status at ``status_hz``.
 
-    ``core`` may be several devices (a simulated fleet in one process): each tick steps every
+    ``cores`` is one device, or several (a simulated fleet in one process): each tick steps every
     one of them in turn on the same deadline. The loop ends after ``duration_s`` of ticks, or
     when ``should_stop`` is set (signals).
     """
-    cores = [core] if isinstance(core, DeviceCore) else list(core)
     first = cores[0]
     n = None if duration_s is None else round(duration_s * first.cfg.controller.loop_hz)
     stop = should_stop.is_set
@@ -402,7 +401,7 @@ def run_loop(
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
-        _loop(cores, timer, clock, n, stop)
+        _loop(list(cores), timer, clock, n, stop)
     finally:
         if gc_was_enabled:
             gc.enable()
@@ -447,12 +446,9 @@ def _loop(
             gc.collect(2 if first.tick % (50 * status_every) == 0 else 1)
 
 
-def shutdown(
-    core: DeviceCore | Sequence[DeviceCore], timer: LoopTimer, clock: Clock, ticks: int = 25
-) -> None:
+def shutdown(cores: Sequence[DeviceCore], timer: LoopTimer, clock: Clock, ticks: int = 25) -> None:
     """Zero torque out: keep ticking while stopping so the torque slews to zero (50 ms at the
-    default limits), then command exact zeros and close the backend."""
-    cores = [core] if isinstance(core, DeviceCore) else list(core)
+    default limits), then command exact zeros and close the backends."""
     for c in cores:
         c.stop(clock.now(), "shutdown")
     for _ in range(ticks):

@@ -19,6 +19,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import msgspec
 import numpy as np
@@ -230,33 +231,33 @@ def bench_tuner(repeats: int) -> list[BenchResult]:
 SYSTEM_SECONDS = 60.0
 
 
+def _demo(
+    seconds: float, *extra: str, slack_s: float = 180.0
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``negdamp demo`` in a subprocess, the viewer off (its cost is benchmarked on its own):
+    the demo's summary and the ground station's."""
+    with tempfile.TemporaryDirectory(prefix="negdamp-bench-") as tmp:
+        proc = subprocess.run(
+            [sys.executable, "-m", "shared.cli", "demo", "--duration", str(seconds), "--out",
+             tmp, "--json", f"{tmp}/s.json", "--rerun", "off", *extra],
+            capture_output=True,
+            text=True,
+            timeout=seconds + slack_s,
+            check=False,
+        )  # fmt: skip
+        if proc.returncode != 0:
+            what = " ".join(("demo", *extra))
+            raise NegdampError(f"{what} failed: {proc.stderr.strip()[-500:]}")
+        return (
+            json.loads(Path(f"{tmp}/s.json").read_text()),
+            json.loads(Path(f"{tmp}/ground/summary.json").read_text()),
+        )
+
+
 def bench_system(repeats: int) -> list[BenchResult]:
     """The two-process demo over Zenoh, then a naive ``time.sleep`` loop and cyclictest for the
     same time, one after the other in this run: the device's timing next to the machine's floor."""
-    with tempfile.TemporaryDirectory(prefix="negdamp-bench-") as tmp:
-        proc = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "shared.cli",
-                "demo",
-                "--duration",
-                str(SYSTEM_SECONDS),
-                "--out",
-                tmp,
-                "--json",
-                f"{tmp}/s.json",
-                "--rerun",
-                "off",  # the viewer's cost is benchmarked on its own (rerun)
-            ],
-            capture_output=True,
-            text=True,
-            timeout=SYSTEM_SECONDS + 180,
-            check=False,
-        )
-        if proc.returncode != 0:
-            raise NegdampError(f"the demo failed: {proc.stderr.strip()[-500:]}")
-        s = json.loads(Path(f"{tmp}/s.json").read_text())
+    s, _ = _demo(SYSTEM_SECONDS)
     naive = naive_sleep_loop(0.002, min(SYSTEM_SECONDS, 20.0), MonotonicClock())
     cyc = run_cyclictest(min(SYSTEM_SECONDS, 20.0))
     dev_late = 100.0 * s["late_fraction"]
@@ -354,38 +355,12 @@ def bench_fleet(repeats: int) -> list[BenchResult]:
     the station's and the device process's CPU, the device loop's late ticks."""
     results = []
     for n in FLEET_SIZES:
-        with tempfile.TemporaryDirectory(prefix="negdamp-bench-") as tmp:
-            proc = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "shared.cli",
-                    "demo",
-                    "--devices",
-                    str(n),
-                    "--duration",
-                    str(FLEET_SECONDS),
-                    "--out",
-                    tmp,
-                    "--json",
-                    f"{tmp}/s.json",
-                    "--rerun",
-                    "off",
-                ],
-                capture_output=True,
-                text=True,
-                timeout=FLEET_SECONDS + 240,
-                check=False,
-            )
-            if proc.returncode != 0:
-                raise NegdampError(f"the {n}-device demo failed: {proc.stderr.strip()[-500:]}")
-            s = json.loads(Path(f"{tmp}/s.json").read_text())
-            ground = json.loads(Path(f"{tmp}/ground/summary.json").read_text())
-        fleet = s.get("fleet") or [s]
+        s, ground = _demo(FLEET_SECONDS, "--devices", str(n), slack_s=240.0)
+        fleet = s["fleet"]
         per_min = statistics.mean(d["windows_scored"] for d in fleet) / (FLEET_SECONDS / 60.0)
         failed = sum(d["windows_failed"] for d in fleet)
         rtts = [d["round_trip_ms_p99"] for d in fleet if d["round_trip_ms_p99"] is not None]
-        gaps = sum(d["gaps"] if "gaps" in d else d["telemetry_gaps"] for d in fleet)
+        gaps = sum(d["gaps"] for d in fleet)
         results += [
             BenchResult(
                 name=f"fleet {n}: windows scored per device per minute",

@@ -20,6 +20,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,24 @@ def free_port() -> int:
         return port
 
 
+def wait_ready(
+    ready: Callable[[], bool],
+    timeout_s: float,
+    proc: subprocess.Popen[bytes],
+    what: str,
+    not_ready: str,
+) -> None:
+    """Until ``ready()``, or a clear error: the child ``what`` exited, or ``not_ready``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise NegdampError(f"{what} exited early (code {proc.returncode})")
+        if ready():
+            return
+        time.sleep(0.05)
+    raise NegdampError(f"{what} {not_ready} within {timeout_s} s")
+
+
 def wait_listening(
     host: str,
     port: int,
@@ -47,14 +66,12 @@ def wait_listening(
     proc: subprocess.Popen[bytes],
     what: str = "the ground station",
 ) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise NegdampError(f"{what} exited early (code {proc.returncode})")
+    def listening() -> bool:
         with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
-            return
-        time.sleep(0.05)
-    raise NegdampError(f"{what} did not listen on {host}:{port} within {timeout_s} s")
+            return True
+        return False
+
+    wait_ready(listening, timeout_s, proc, what, f"did not listen on {host}:{port}")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -90,18 +107,6 @@ def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
         return subprocess.Popen(
             [sys.executable, "-m", "shared.cli", *args], stdout=f, stderr=subprocess.STDOUT, env=env
         )
-
-
-def _wait_log(log: Path, text: str, timeout_s: float, proc: subprocess.Popen[bytes]) -> None:
-    """Until a child has printed ``text`` (its start-up line) — a client opens no port."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise NegdampError(f"the ground station exited early (code {proc.returncode})")
-        if log.exists() and text in log.read_text(errors="replace"):
-            return
-        time.sleep(0.05)
-    raise NegdampError(f"the ground station did not start within {timeout_s} s: see {log}")
 
 
 def _stop(proc: subprocess.Popen[bytes], timeout_s: float) -> int:
@@ -178,7 +183,15 @@ def run(args: argparse.Namespace) -> int:
         if router is None:
             wait_listening(host, int(port), 20.0, ground)
         else:
-            _wait_log(out / "ground.log", "negdamp ground", 20.0, ground)
+            # A client opens no port: wait for the station's start-up line.
+            log = out / "ground.log"
+            wait_ready(
+                lambda: log.exists() and "negdamp ground" in log.read_text(errors="replace"),
+                20.0,
+                ground,
+                "the ground station",
+                f"did not start (see {log})",
+            )
         if view.mode is live.Mode.SERVE:
             print(f"Rerun web viewer: {live.web_url(view)}", flush=True)
         dev_args = [

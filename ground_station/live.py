@@ -321,7 +321,6 @@ class LiveView:
         self.stats = Stats()
         self.url: str | None = None
         self.devices: dict[str, _Device] = {}
-        self._blueprint_for: tuple[str, ...] = ()
         self._styled_paths: set[str] = set()
         self._q: queue.Queue[tuple[str, Any] | None] = queue.Queue(max_queue)
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id or str(uuid.uuid4()))
@@ -370,7 +369,6 @@ class LiveView:
             except RuntimeError as exc:
                 raise NegdampError(f"cannot serve the Rerun web viewer: {exc}") from None
             self.url = web_url(o, grpc)
-            self.grpc_url = grpc
             if on_url is not None:
                 on_url(self.url)
 
@@ -465,10 +463,10 @@ class LiveView:
         d = self.devices.get(device_id)
         if d is None:
             d = self.devices[device_id] = _Device()
-            ids = tuple(sorted(self.devices))
-            if ids != self._blueprint_for:
-                self._blueprint_for = ids
-                self.rec.send_blueprint(blueprint(ids, self.opts.window_s), make_default=True)
+            # A new device: the layout gets its tab.
+            self.rec.send_blueprint(
+                blueprint(sorted(self.devices), self.opts.window_s), make_default=True
+            )
         return d
 
     def _handle(self, kind: str, msg: Any) -> None:
@@ -529,7 +527,9 @@ class LiveView:
         self._device(w.device_id)
         d = f"device/{w.device_id}/tuner"
         terrain = (
-            TERRAINS[w.terrain].value if w.terrain is not None and 0 <= w.terrain < 5 else "unknown"
+            TERRAINS[w.terrain].value
+            if w.terrain is not None and 0 <= w.terrain < len(TERRAINS)
+            else "unknown"
         )
         self.rec.reset_time()
         self.rec.set_time("device_time", duration=w.t_end_s)
