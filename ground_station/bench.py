@@ -28,13 +28,20 @@ from scipy import signal
 from device.controller import Measurement, Mode, Params, State, step
 from device.sim.runner import simulate
 from device.timing import MonotonicClock, naive_sleep_loop, run_cyclictest
-from ground_station import offline
-from ground_station.output import table, write_json
+from ground_station import offline, soak
+from ground_station.output import run_dir, table, write_json
 from ground_station.recorder import McapSink
 from ground_station.recording import batches_from_run
 from ground_station.tuner import step_time_ms
 from shared import protocol
-from shared.config import ControllerConfig, CourseConfig, Segment, Terrain, default_course
+from shared.config import (
+    ControllerConfig,
+    CourseConfig,
+    Segment,
+    Terrain,
+    TunerConfig,
+    default_course,
+)
 from shared.errors import NegdampError
 
 
@@ -223,6 +230,35 @@ def bench_tuner(repeats: int) -> list[BenchResult]:
                 target="≪ 2000 ms (one window)",
                 ok=tpe < 100.0,
                 repeats=max(1, repeats // 3),
+            )
+        )
+    default = TunerConfig()
+    for n in (10, 100, 1000, 1800):
+        steps = max(1, repeats // 3)
+        new = statistics.median(
+            step_time_ms(
+                n,
+                storage="journal",
+                strategy=default.strategy.value,
+                history=default.history,
+                max_step=default.max_step,
+            )
+            for _ in range(steps)
+        )
+        paper = statistics.median(
+            step_time_ms(n, storage="journal", strategy="paper") for _ in range(steps)
+        )
+        out.append(
+            BenchResult(
+                name=f"tuner step ({default.strategy.value}, journal) at {n} trials",
+                value=new,
+                unit="ms",
+                baseline="paper strategy (journal)",
+                baseline_value=paper,
+                ratio=paper / new,
+                target="≤ 10 ms at 1 800 trials (an hour of windows)",
+                ok=new <= 10.0 if n == 1800 else None,
+                repeats=steps,
             )
         )
     return out
@@ -769,8 +805,81 @@ BENCHMARKS: dict[str, Callable[[int], BenchResult | list[BenchResult]]] = {
 }
 
 
+def _or_nan(v: float | None) -> float:
+    return math.nan if v is None else v
+
+
+def bench_soak(minutes: float, out: Path) -> list[BenchResult]:
+    """An hour of the demo (``soak``): memory growth per process, late ticks per minute, windows
+    scored, samples lost. Not in the default run (it takes the hour)."""
+    r = soak.run_soak(minutes, out)
+    late = r.late_ticks_per_min
+    worst = max(late) if late else 0
+    results = [
+        BenchResult(
+            name=f"soak {minutes:g} min: {role} memory growth after warm-up",
+            value=_or_nan(r.growth_mb_per_h[role]),
+            unit="MB/h",
+            baseline="resident at warm-up end (MB)",
+            baseline_value=r.rss_start_mb[role],
+            ratio=None,
+            target=f"bounded; at the end {_or_nan(r.rss_end_mb[role]):.0f} MB",
+            ok=None,
+            repeats=1,
+        )
+        for role in soak.ROLES
+    ]
+    scored = sum(r.windows_scored_per_min)
+    results += [
+        BenchResult(
+            name=f"soak {minutes:g} min: ticks > 1 ms late per minute, median",
+            value=statistics.median(late) if late else math.nan,
+            unit="/min of 30 000",
+            baseline="worst minute",
+            baseline_value=float(worst),
+            ratio=None,
+            target="≤ 150 (0.5 %)",
+            ok=bool(late) and statistics.median(late) <= 150,
+            repeats=1,
+        ),
+        BenchResult(
+            name=f"soak {minutes:g} min: windows scored",
+            value=float(scored),
+            unit="windows",
+            baseline="failed",
+            baseline_value=float(sum(r.windows_failed_per_min)),
+            ratio=None,
+            target="≥ 20 per minute walking",
+            ok=None,
+            repeats=1,
+        ),
+        BenchResult(
+            name=f"soak {minutes:g} min: telemetry samples missing from the recording",
+            value=float(r.samples_missing),
+            unit="samples",
+            baseline="recorded",
+            baseline_value=float(r.samples_recorded),
+            ratio=None,
+            target="0",
+            ok=r.samples_missing == 0,
+            repeats=1,
+        ),
+    ]
+    print(f"soak: figures in {out / 'soak.json'}, plot {out / 'soak.png'}", file=sys.stderr)
+    return results
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--only", nargs="+", choices=list(BENCHMARKS), help="run only these")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        choices=[*BENCHMARKS, "soak"],
+        help="run only these (soak, the hour-long demo, runs only when named)",
+    )
+    parser.add_argument(
+        "--soak-minutes", type=float, default=60.0, help="soak length (default 60 min)"
+    )
+    parser.add_argument("--soak-out", help="soak output folder (default runs/soak-<timestamp>)")
     parser.add_argument("--repeats", type=int, default=5, help="repetitions (median; default 5)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
 
@@ -780,6 +889,9 @@ def run(args: argparse.Namespace) -> int:
         raise NegdampError(f"--repeats must be at least 1, got {args.repeats}")
     results: list[BenchResult] = []
     for name in args.only or list(BENCHMARKS):
+        if name == "soak":
+            results.extend(bench_soak(args.soak_minutes, run_dir(args.soak_out, "soak")))
+            continue
         r = BENCHMARKS[name](args.repeats)
         results.extend(r if isinstance(r, list) else [r])
     info = machine()

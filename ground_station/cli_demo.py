@@ -20,7 +20,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -28,9 +28,16 @@ import numpy as np
 
 from ground_station import live, offline
 from ground_station.output import run_dir, table, write_json
-from ground_station.recording import load
+from ground_station.recording import DeviceRecording, load
 from ground_station.report import analyze_device, write_html
-from shared.config import CourseConfig, SubjectConfig, default_course, load_toml
+from shared.config import (
+    CourseConfig,
+    SubjectConfig,
+    TunerConfig,
+    TunerStrategy,
+    default_course,
+    load_toml,
+)
 from shared.errors import NegdampError
 
 
@@ -96,6 +103,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=1,
         help="simulated devices (one process; ids exo1 … exoN), all tuned by one station",
+    )
+    parser.add_argument(
+        "--tuner",
+        choices=[s.value for s in TunerStrategy],
+        help=f"tuner strategy (default {TunerConfig().strategy.value}; docs/tuner.md)",
     )
     parser.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
     live.add_arguments(parser, headless_default="save OUT/session.rrd")
@@ -175,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
             "--summary",
             str(out / "ground" / "summary.json"),
             *view_args,
+            *(["--tuner", args.tuner] if args.tuner else []),
         ],
         out / "ground.log",
     )
@@ -223,13 +236,17 @@ def run(args: argparse.Namespace) -> int:
             _stop(router, 10.0)
     if device.returncode != 0:
         raise NegdampError(f"the device exited with code {device.returncode}: see {out}/device.log")
-    summary = build_summary(out, endpoint, wall)
-    print_summary(summary)
     rec = out / "ground" / "recording.mcap"
+    recs = (
+        {d: r for d, r in load(rec).items() if r.arrays}
+        if rec.exists() and args.devices <= 4
+        else {}
+    )
+    summary = build_summary(out, endpoint, wall, recs)
+    print_summary(summary)
     if rec.exists() and args.devices > 4:
         print(f"\nrecording {rec} (analyze it with: negdamp analyze {rec})")
-    elif rec.exists():
-        recs = {d: r for d, r in load(rec).items() if r.arrays}
+    elif recs:
         (out / "analysis").mkdir(exist_ok=True)
         reports = [analyze_device(r, 65.8, out / "analysis") for r in recs.values()]
         write_html(reports, rec, out / "analysis" / "report.html")
@@ -243,7 +260,11 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_summary(out: Path, endpoint: str, wall_s: float) -> dict[str, Any]:
+def build_summary(
+    out: Path, endpoint: str, wall_s: float, recs: dict[str, DeviceRecording] | None = None
+) -> dict[str, Any]:
+    """The run's summary from the two processes' summaries; the per-terrain figures from the
+    recording (``recs``), or from the station's telemetry file when it wrote no recording."""
     dev = json.loads((out / "device_summary.json").read_text())
     gs = json.loads((out / "ground" / "summary.json").read_text())
     device_id = dev["device_id"]
@@ -302,22 +323,27 @@ def build_summary(out: Path, endpoint: str, wall_s: float) -> dict[str, Any]:
             )
         summary["fleet"] = fleet
     npz = out / "ground" / f"telemetry_{device_id}.npz"
-    if npz.exists():
-        d = np.load(npz)
-        if "terrain" in d and d["t_s"].size > 1000:
-            q = np.column_stack([d["q_left"], d["q_right"]])
-            tau = np.column_stack([d["tau_applied_left"], d["tau_applied_right"]])
-            _, terrains = offline.terrain_figures(d["t_s"], q, tau, d["beta"], d["terrain"], 500.0)
-            summary["terrains"] = [
-                {
-                    "terrain": t.terrain,
-                    "tag": t.tag,
-                    "seconds": t.seconds,
-                    "beta_mean": t.beta_mean,
-                    "negative_power_pct": t.negative_power_pct,
-                }
-                for t in terrains
-            ]
+    cols: Mapping[str, np.ndarray] | None = None
+    if recs and device_id in recs:
+        cols = recs[device_id].arrays
+    elif npz.exists():
+        cols = np.load(npz)
+    if cols is not None and "terrain" in cols and cols["t_s"].size > 1000:
+        q = np.column_stack([cols["q_left"], cols["q_right"]])
+        tau = np.column_stack([cols["tau_applied_left"], cols["tau_applied_right"]])
+        _, terrains = offline.terrain_figures(
+            cols["t_s"], q, tau, cols["beta"], cols["terrain"], 500.0
+        )
+        summary["terrains"] = [
+            {
+                "terrain": t.terrain,
+                "tag": t.tag,
+                "seconds": t.seconds,
+                "beta_mean": t.beta_mean,
+                "negative_power_pct": t.negative_power_pct,
+            }
+            for t in terrains
+        ]
     return summary
 
 

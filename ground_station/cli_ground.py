@@ -19,7 +19,7 @@ from ground_station.cli_record import session_metadata
 from ground_station.output import write_json
 from ground_station.recorder import Recorder
 from ground_station.station import Station, print_status
-from shared.config import StationConfig, convert, load_toml
+from shared.config import StationConfig, TunerConfig, TunerStrategy, convert, load_toml
 from shared.errors import NegdampError
 from shared.transport import add_zenoh_arguments, open_session, zenoh_from_args
 
@@ -30,6 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--user", help="user (subject) id: one study per (device, user)")
     parser.add_argument("--devices", help="device id to tune, or * for all (default *)")
     parser.add_argument("--study-dir", default="studies", help="Optuna journals (default studies/)")
+    parser.add_argument(
+        "--tuner",
+        choices=[s.value for s in TunerStrategy],
+        help="tuner strategy (default from the configuration: "
+        f"{TunerConfig().strategy.value}; paper = the paper's optimizer; docs/tuner.md)",
+    )
     parser.add_argument("--out", help="folder for windows.jsonl, telemetry and the summary")
     parser.add_argument("--duration", type=float, help="seconds to run (default: until stopped)")
     parser.add_argument("--summary", metavar="PATH", help="write the summary JSON here at exit")
@@ -57,6 +63,8 @@ def load_config(args: argparse.Namespace) -> StationConfig:
     for arg, key in (("station_id", "station_id"), ("user", "user_id"), ("devices", "devices")):
         if getattr(args, arg):
             data[key] = getattr(args, arg)
+    if getattr(args, "tuner", None):
+        data["tuner"]["strategy"] = args.tuner
     data["zenoh"] = msgspec.to_builtins(zenoh_from_args(cfg.zenoh, args))
     return convert(data, StationConfig, source="command line")
 
@@ -102,7 +110,14 @@ def run(args: argparse.Namespace) -> int:
         session.close()
         raise
     station = Station(
-        cfg, session, study_dir=study_dir, out_dir=out, observe=args.observe, viewer=viewer
+        cfg,
+        session,
+        study_dir=study_dir,
+        out_dir=out,
+        observe=args.observe,
+        viewer=viewer,
+        # The MCAP recording is the record; kept in memory too, an hour would be ~0.5 GB.
+        keep_telemetry=recorder is None,
     )
     where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or (
         f"the endpoints of {cfg.zenoh.config_file}" if cfg.zenoh.config_file else "defaults"

@@ -9,7 +9,7 @@ from pathlib import Path
 import msgspec
 
 from device.sim.runner import simulate
-from ground_station import offline, plots
+from ground_station import offline, plots, tune_eval
 from ground_station.output import progress, run_dir, table, write_json
 from shared.config import (
     CourseConfig,
@@ -25,7 +25,9 @@ DEFAULT_SWEEP_BETAS = (1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="what", required=True, metavar="{treadmill,course,sweep}")
+    sub = parser.add_subparsers(
+        dest="what", required=True, metavar="{treadmill,course,sweep,tune-eval}"
+    )
 
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -60,6 +62,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--w-jerk", type=float, help="objective jerk weight (default from config)")
     p.add_argument("--jobs", type=int, default=2)
 
+    p = sub.add_parser(
+        "tune-eval",
+        help="tuner strategies over random terrain courses and simulated subjects (offline)",
+    )
+    common(p)
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        choices=list(tune_eval.VARIANTS),
+        default=list(tune_eval.VARIANTS),
+        help="strategies to compare (default: all)",
+    )
+    p.add_argument("--subjects", type=int, default=5, help="simulated subjects (default 5)")
+    p.add_argument("--subject-seed", type=int, default=0, help="seed of the subject draw")
+    p.add_argument("--courses", type=int, default=3, help="random courses (default 3)")
+    p.add_argument("--course-seed", type=int, default=0, help="seed of the first course")
+    p.add_argument(
+        "--course-minutes", type=float, default=5.0, help="length of each course (default 5)"
+    )
+    p.add_argument(
+        "--reference-s",
+        type=float,
+        default=30.0,
+        help="seconds per β and terrain of each subject's fixed-β reference sweep (default 30)",
+    )
+    p.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
+
 
 def _check_positive(name: str, value: float) -> None:
     if not value > 0:
@@ -67,6 +96,8 @@ def _check_positive(name: str, value: float) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.what == "tune-eval":
+        return _tune_eval(args)
     if args.what == "treadmill":
         return _treadmill(args)
     if args.what == "course":
@@ -239,4 +270,72 @@ def _sweep(args: argparse.Namespace) -> int:
     write_json(out / "sweep.json", res)
     write_json(args.json, res)
     print(f"figure: {fig}")
+    return 0
+
+
+def _tune_eval(args: argparse.Namespace) -> int:
+    _check_positive("--course-minutes", args.course_minutes)
+    _check_positive("--reference-s", args.reference_s)
+    for name in ("--subjects", "--courses", "--jobs"):
+        if getattr(args, name[2:]) < 1:
+            raise NegdampError(f"{name} must be at least 1, got {getattr(args, name[2:])}")
+    variants = [tune_eval.VARIANTS[v] for v in dict.fromkeys(args.variants)]
+    out = run_dir(args.out, "tune-eval")
+    course_s = 60.0 * args.course_minutes
+    total = args.subjects + args.subjects * args.courses * len(variants)
+    t0 = time.perf_counter()
+    with progress(total, "tune-eval") as bar:
+        res = tune_eval.evaluate(
+            variants,
+            n_subjects=args.subjects,
+            subject_seed=args.subject_seed,
+            n_courses=args.courses,
+            course_seed=args.course_seed,
+            course_s=course_s,
+            tuner_seed=args.seed,
+            reference_s=args.reference_s,
+            jobs=args.jobs,
+            on_done=bar.update,
+        )
+    print(
+        f"tuner evaluation: {args.subjects} subjects (seed {args.subject_seed}) × "
+        f"{args.courses} courses of {args.course_minutes:g} min (seeds {args.course_seed}–"
+        f"{args.course_seed + args.courses - 1}), tuner seed {args.seed}; "
+        f"{time.perf_counter() - t0:.0f} s\n"
+    )
+    print(
+        table(
+            [
+                "variant",
+                "regret ×1e3",
+                "± se",
+                "runs better than paper",
+                "adapt (s)",
+                "never adapted (%)",
+                "|Δβ| per window",
+                "failed",
+                "step ms p50",
+                "step ms max",
+            ],
+            [
+                [
+                    s.variant,
+                    s.regret_mean * 1e3,
+                    s.regret_se * 1e3,
+                    "—" if s.regret_vs_paper_wins is None else f"{s.regret_vs_paper_wins}/{s.runs}",
+                    s.adapt_s_mean,
+                    s.adapt_censored_pct,
+                    s.oscillation_mean,
+                    f"{s.failed}/{s.windows}",
+                    s.step_ms_median,
+                    s.step_ms_max,
+                ]
+                for s in res.summaries
+            ],
+        )
+    )
+    fig = plots.tune_eval_figure(res, out)
+    write_json(out / "tune_eval.json", res)
+    write_json(args.json, res)
+    print(f"\nfigure: {fig}   all runs: {out / 'tune_eval.json'}")
     return 0

@@ -41,6 +41,7 @@ import sys
 import threading
 import time
 import uuid
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -342,7 +343,9 @@ class LiveView:
                 o.path.touch()
             except OSError as exc:
                 raise NegdampError(f"cannot write {o.path}: {exc.strerror}") from None
-            self.rec.save(o.path)
+            # No footer: its manifest of every chunk grows in memory all session (~170 MB an hour
+            # at this rate of chunks); `rerun rrd optimize` adds one afterwards if wanted.
+            self.rec.save(o.path, write_footer=False)
         elif o.mode is Mode.SPAWN:
             # The viewer of the pinned rerun-sdk sits beside this interpreter (the venv's bin),
             # which need not be on PATH.
@@ -665,8 +668,11 @@ def read_rrd(path: Path) -> RrdContents:
     import pyarrow as pa  # type: ignore[import-untyped]  # noqa: PLC0415
     import rerun.chunk as rc  # noqa: PLC0415
 
-    reader = rc.RrdReader(path)
-    recs = reader.recordings()
+    with warnings.catch_warnings():
+        # Sessions are saved without the footer on purpose (LiveView._open_sink): read by a scan.
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = rc.RrdReader(path)
+        recs = reader.recordings()
     if not recs:
         raise NegdampError(f"{path}: no recording in this .rrd")
     parts: dict[str, list[Any]] = {}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -16,6 +17,9 @@ from device.sim.gait import TERRAIN_CODES
 from device.sim.runner import RunLog
 from ground_station.offline import CourseResult, SweepResult, TreadmillResult
 from shared.config import TERRAIN_TAGS, Terrain
+
+if TYPE_CHECKING:
+    from ground_station.tune_eval import EvalResult
 
 GAIT = np.linspace(0.0, 100.0, 101)
 TERRAIN_COLORS = {
@@ -228,3 +232,53 @@ def sweep_figure(res: SweepResult, out: Path) -> Path:
     a3.set_ylabel("Δ mean |jerk| (rad/s³)")
     fig.suptitle("Tuner objective over 2 s windows, fixed β, per terrain (model, not a table)")
     return _save(fig, out / "sweep_objective.png")
+
+
+def tune_eval_figure(res: EvalResult, out: Path) -> Path:
+    """Regret, time to adapt and oscillation per variant; β over time on one course, paper
+    beside the variant with the lowest regret, against each terrain's best β."""
+    out.mkdir(parents=True, exist_ok=True)
+    fig = plt.figure(figsize=(13, 7.5))
+    grid = fig.add_gridspec(2, 3)
+    names = [s.variant for s in res.summaries]
+    x = np.arange(len(names))
+    colors = ["tab:gray" if n == "paper" else "tab:blue" for n in names]
+    a1, a2, a3 = (fig.add_subplot(grid[0, i]) for i in range(3))
+    a1.bar(x, [s.regret_mean * 1e3 for s in res.summaries], color=colors,
+           yerr=[s.regret_se * 1e3 for s in res.summaries], capsize=3)  # fmt: skip
+    a1.set_ylabel("mean regret ×10³ (objective units)")
+    a2.bar(x, [s.adapt_s_mean for s in res.summaries], color=colors)
+    a2.set_ylabel("time to adapt after a terrain change (s)")
+    a3.bar(x, [s.oscillation_mean for s in res.summaries], color=colors)
+    a3.set_ylabel("mean |Δβ| per window (N·m·s/rad)")
+    for a in (a1, a2, a3):
+        a.set_xticks(x, names, rotation=30)
+    a1.set_title("lower is better")
+    trace = fig.add_subplot(grid[1, :])
+    run0 = res.runs[0]
+    key = (run0.subject_id, run0.course, run0.seed)
+    others = [s for s in res.summaries if s.variant not in ("paper", "fixed")]
+    best = min(others, key=lambda s: s.regret_mean).variant if others else None
+    course = next(c for c in res.courses if c.name == run0.course)
+    ref = next(r for r in res.references if r.subject_id == run0.subject_id)
+    t0 = 0.0
+    for seg in course.segments:
+        b = ref.curves[seg.terrain.value].best_beta
+        trace.axvspan(t0, t0 + seg.duration_s, color=TERRAIN_COLORS[seg.terrain], alpha=0.12)
+        trace.hlines(b, t0, t0 + seg.duration_s, color="k", lw=2)
+        trace.text(t0 + 1, 2.55, TERRAIN_TAGS[seg.terrain], fontsize=8)
+        t0 += seg.duration_s
+    for name, style in (("paper", "tab:gray"), (best, "tab:blue")):
+        r = next(
+            (r for r in res.runs if r.variant == name and (r.subject_id, r.course, r.seed) == key),
+            None,
+        )
+        if r is not None:
+            trace.step([w.t_start_s for w in r.windows], [w.beta for w in r.windows],
+                       where="post", color=style, label=name)  # fmt: skip
+    trace.set_ylim(0.9, 2.65)
+    trace.set_xlabel(f"time (s) — subject {run0.subject_id}, course {run0.course}")
+    trace.set_ylabel("β per window")
+    trace.legend(loc="lower right", title="black: best fixed β of the terrain")
+    fig.suptitle("Tuner strategies on simulated subjects and random terrain courses")
+    return _save(fig, out / "tune_eval.png")

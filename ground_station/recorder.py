@@ -135,6 +135,14 @@ def _publish_time_ns(payload: bytes) -> int:
         return 0
 
 
+def steady_wall_ns() -> Callable[[], int]:
+    """Wall-clock time that never jumps: the wall clock read once, advanced by the monotonic
+    clock. MCAP log times are durations to replay and ``--start/--end``; an NTP step or a user
+    setting the clock mid-session must not tear the recording apart (tests/faults)."""
+    wall0, mono0 = time.time_ns(), time.monotonic_ns()
+    return lambda: wall0 + (time.monotonic_ns() - mono0)
+
+
 class Recorder:
     """Subscribes to ``negdamp/**`` and records it from its own thread."""
 
@@ -144,10 +152,10 @@ class Recorder:
         path: Path,
         metadata: dict[str, str],
         *,
-        clock_ns: Callable[[], int] = time.time_ns,
+        clock_ns: Callable[[], int] | None = None,
     ) -> None:
         self.sink = McapSink(path, metadata)
-        self.clock_ns = clock_ns
+        self.clock_ns = clock_ns or steady_wall_ns()
         # One queue in arrival order for every subscriber (a replay depends on commands and
         # telemetry keeping their order). The callbacks only stamp and append.
         self._queue: collections.deque[tuple[int, zenoh.Sample]] = collections.deque(

@@ -7,6 +7,7 @@ not decode.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,7 +74,8 @@ def iter_messages(path: Path) -> Iterator[Recorded]:
                         f"{getattr(schema, 'name', None)!r}, not a negdamp message"
                     )
                 yield Recorded(channel.topic, msg.log_time, msg.publish_time, msg.data)
-        except (McapError, EOFError) as exc:
+        except (McapError, EOFError, struct.error) as exc:
+            # struct.error: a file cut inside a record's fixed-size fields (mcap reads them raw).
             if summary is not None:
                 raise NegdampError(f"{path}: corrupt at byte {f.tell()}: {exc}") from None
             # A truncated file ends here; what came before is kept.

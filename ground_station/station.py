@@ -1,13 +1,15 @@
 """The ground station (DESIGN §1, §3): telemetry in, 2 s windows, Optuna ask/tell, β out.
 
 Per device it keeps a :class:`DeviceTrack`: sequence continuity, the current trial and its window,
-and (for the run summary) the telemetry it received. Windows are attributed to a trial by the β the
-device *reports it applied*, not by wall time: after publishing a β the station waits until the
-device's telemetry shows that β applied under that command's sequence number, lets ``settle_s``
-pass (the ramp and the person's response are not scored), then collects ``window_s`` of samples
-with that β. A window that sees a telemetry gap, a fault, a state other than assisting, a
-different β, or almost no hip motion (standing) is failed, never scored as a number (paper §II-B;
-DESIGN §3).
+and, only when no recording is written (``keep_telemetry``), the telemetry it received: a
+recording is the record, and a session of hours must not grow the station's memory.
+
+Windows are attributed to a trial by the β the device *reports it applied*, not by wall time: after
+publishing a β the station waits until the device's telemetry shows that β applied under that
+command's sequence number, lets ``settle_s`` pass (the ramp and the person's response are not
+scored), then collects ``window_s`` of samples with that β. A window that sees a telemetry gap, a
+fault, a state other than assisting, a different β, or almost no hip motion (standing) is failed,
+never scored as a number (paper §II-B; DESIGN §3).
 
 Zenoh delivers into ring channels (never blocking Zenoh's threads); the station's own thread polls
 them, so tuning, publishing and recording never run inside a Zenoh callback.
@@ -18,6 +20,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,18 +30,23 @@ import msgspec
 import numpy as np
 import zenoh
 
-from ground_station import features
 from ground_station.live import LiveView
 from ground_station.tuner import Tuner
+from ground_station.windowing import Context, Feed, Window
 from shared import keys, protocol
 from shared.config import StationConfig
-from shared.protocol import DeviceState, Reason, Rejected
+from shared.protocol import Reason, Rejected
 from shared.transport import advanced_subscriber
 
 log = logging.getLogger("negdamp.ground")
 
-OUTAGE_LATENESS_S = 0.5
-"""A batch this late was held up by an outage (live ones take ~1 ms)."""
+LATE_S = 0.5
+"""A batch this late was held up (live ones take ~1 ms): counted in ``late_batches``, kept out of
+the latency figures (which are the link's, not a recovery's)."""
+OUTAGE_LATENESS_S = 2.0
+"""A batch this late was held up by an outage: the window it falls in is failed. Less is a slow
+or lossy link, not an outage: TCP's retransmission stalls at 10 % loss reach ~1.3 s
+(tests/faults/test_link_quality.py), and the window's samples are all there, with its β."""
 RESEND_S = 1.0
 """While waiting for the device to apply a β, re-send the command this often."""
 FIELDS = (
@@ -55,28 +63,6 @@ FIELDS = (
 
 
 @dataclass
-class Window:
-    trial: int
-    beta: float
-    cmd_seq: int
-    published_at: float
-    resent_at: float
-    origin: float
-    """When the previous window ended (or, for the first trial, when β was published): the round
-    trip window end → tell/ask → publish → device applies → telemetry shows it starts here."""
-    follows_window: bool = False
-    """False for a device's first trial: its command goes out on a publisher declared that
-    instant, and Zenoh's route takes 50–75 ms to settle; round-trip statistics cover the tuning
-    loop proper (window after window)."""
-    phase: str = "wait"  # wait → settle → collect
-    applied_t: float = 0.0
-    q_left: list[float] = field(default_factory=list)
-    q_right: list[float] = field(default_factory=list)
-    t: list[float] = field(default_factory=list)
-    terrain: list[int] = field(default_factory=list)
-
-
-@dataclass
 class DeviceTrack:
     device_id: str
     tuner: Tuner | None
@@ -86,16 +72,19 @@ class DeviceTrack:
     batches: int = 0
     gaps: int = 0
     missing_batches: int = 0
-    latencies_s: list[float] = field(default_factory=list)
+    latencies_s: array[float] = field(default_factory=lambda: array("d"))
+    """Per batch, arrival − device time: 8 bytes each (1.4 MB an hour), not a Python float's 32."""
     round_trips_s: list[float] = field(default_factory=list)
     """Window end → the telemetry showing the new β applied arrives here."""
     apply_delays_s: list[float] = field(default_factory=list)
+    """Window end → the device tick that applied it (device clock; same host only)."""
     first_apply_s: float | None = None
     """The first trial's publication → applied (excluded from the statistics above)."""
     tuner_ms: list[float] = field(default_factory=list)
     """Tell + ask + publish per window."""
-    """Window end → the device tick that applied it (device clock; same host only)."""
     window: Window | None = None
+    last_context: Context | None = None
+    """Gait features of the last scored window: the context of the next proposal."""
     windows_scored: int = 0
     windows_failed: int = 0
     failed_reasons: dict[str, int] = field(default_factory=dict)
@@ -108,7 +97,7 @@ class DeviceTrack:
     late_batches: int = 0
     min_offset: float = float("inf")
     """Least (station clock − device clock) seen: latency + the clocks' difference."""
-    """Batches that arrived more than OUTAGE_LATENESS_S after they were made (recovered)."""
+    """Batches that arrived more than LATE_S after the fastest (held up, or recovered)."""
 
 
 class Station:
@@ -196,6 +185,10 @@ class Station:
                 beta_max=t.beta_max,
                 seed=t.seed,
                 n_startup_trials=t.n_startup_trials,
+                strategy=t.strategy.value,
+                history=t.history,
+                max_step=t.max_step,
+                fixed_beta=t.fixed_beta,
             )
             if not tuner.repaired.clean:
                 log.warning("study %s repaired on resume: %s", tuner.study_name, tuner.repaired)
@@ -212,7 +205,7 @@ class Station:
 
     def _next_trial(self, tr: DeviceTrack, origin: float | None = None) -> None:
         assert tr.tuner is not None, "an observing station asks no tuner"
-        prop = tr.tuner.ask()
+        prop = tr.tuner.ask(tr.last_context)
         self.cmd_seq += 1
         now = self.clock()
         tr.window = Window(
@@ -242,6 +235,7 @@ class Station:
         rom: float | None,
         jerk: float | None,
         reason: str = "",
+        context: Context | None = None,
     ) -> None:
         w = tr.window
         assert w is not None
@@ -249,9 +243,10 @@ class Station:
         t_tune = time.perf_counter()
         if objective is not None:
             if tr.tuner is not None:
-                tr.tuner.tell(w.trial, objective)
+                tr.tuner.tell(w.trial, objective, context)
             tr.windows_scored += 1
             tr.last_objective = objective
+            tr.last_context = context
             state = "scored"
         else:
             if tr.tuner is not None:
@@ -261,7 +256,7 @@ class Station:
             state = "failed"
         t_start = w.t[0] if w.t else w.applied_t
         t_end = w.t[-1] if w.t else w.applied_t
-        terrain = int(np.bincount(w.terrain).argmax()) if w.terrain else None
+        terrain = w.dominant_terrain()
         if self.observe:
             tr.window = None  # until the next command is seen
         else:
@@ -332,7 +327,8 @@ class Station:
         # comparable (other hosts), only steady. Observing (a replay) judges nothing.
         offset = now - b.t_mono_s
         tr.min_offset = min(tr.min_offset, offset)
-        late = not self.observe and offset - tr.min_offset > OUTAGE_LATENESS_S
+        held = offset - tr.min_offset
+        late = not self.observe and held > LATE_S
         if late:
             tr.late_batches += 1
         if gap:
@@ -341,12 +337,13 @@ class Station:
         tr.last_seq = b.seq
         tr.batches += 1
         tr.samples += len(b)
-        tr.latencies_s.append(now - b.t_mono_s)
+        if not late:
+            tr.latencies_s.append(now - b.t_mono_s)
         if self.viewer is not None:
             self.viewer.telemetry(b)
         if self.keep:
             self._store(tr, b)
-        self._advance_window(tr, b, now, bool(gap), late)
+        self._advance_window(tr, b, now, bool(gap), late and held > OUTAGE_LATENESS_S)
 
     def _store(self, tr: DeviceTrack, b: protocol.TelemetryBatch) -> None:
         st = tr.store
@@ -380,35 +377,34 @@ class Station:
             if w is None:  # observing, and the next command has not been seen yet
                 return
             t = b.t_s[i]
-            applied = abs(b.beta[i] - w.beta) < 1e-9 and b.beta_cmd_seq[i] == w.cmd_seq
-            if w.phase == "wait":
-                if applied:
-                    w.phase, w.applied_t = "settle", t
-                    # The sample's own time on the device's monotonic clock (the batch was made
-                    # at its last sample): comparable with ours on one host only.
-                    applied_at = b.t_mono_s - (b.t_s[-1] - t)
-                    if w.follows_window:
-                        tr.round_trips_s.append(now - w.origin)
-                        tr.apply_delays_s.append(applied_at - w.origin)
-                    else:
-                        tr.first_apply_s = applied_at - w.origin
-                continue
-            if b.fault[i] or b.state[i] != DeviceState.ASSISTING:
-                self._finish(tr, objective=None, rom=None, jerk=None, reason="device not assisting")
+            ev = w.feed(
+                tcfg,
+                self.fs,
+                t,
+                b.beta[i],
+                b.beta_cmd_seq[i],
+                b.state[i],
+                b.fault[i],
+                b.q_left[i],
+                b.q_right[i],
+                b.dq_filt_left[i],
+                b.dq_filt_right[i],
+                b.flags[i],
+                None if terrain is None else terrain[i],
+            )
+            if ev is Feed.APPLIED:
+                # The sample's own time on the device's monotonic clock (the batch was made at
+                # its last sample): comparable with ours on one host only.
+                applied_at = b.t_mono_s - (b.t_s[-1] - t)
+                if w.follows_window:
+                    tr.round_trips_s.append(now - w.origin)
+                    tr.apply_delays_s.append(applied_at - w.origin)
+                else:
+                    tr.first_apply_s = applied_at - w.origin
+            elif ev is Feed.FAILED:
+                self._finish(tr, objective=None, rom=None, jerk=None, reason=w.fail_reason)
                 return
-            if not applied:
-                self._finish(tr, objective=None, rom=None, jerk=None, reason="β changed in window")
-                return
-            if w.phase == "settle":
-                if t - w.applied_t < tcfg.settle_s:
-                    continue
-                w.phase = "collect"
-            w.t.append(t)
-            w.q_left.append(b.q_left[i])
-            w.q_right.append(b.q_right[i])
-            if terrain is not None:
-                w.terrain.append(terrain[i])
-            if len(w.t) >= round(tcfg.window_s * self.fs):
+            elif ev is Feed.FULL:
                 self._score(tr)
         w = tr.window
         if (
@@ -423,19 +419,15 @@ class Station:
     def _score(self, tr: DeviceTrack) -> None:
         w = tr.window
         assert w is not None
-        tcfg = self.cfg.tuner
-        f = features.window_features(
-            np.asarray(w.q_left), np.asarray(w.q_right), self.fs, window_s=tcfg.jerk_window_s
+        sc = w.score(self.cfg.tuner, self.fs, self.cfg.min_rom_rad)
+        self._finish(
+            tr,
+            objective=sc.objective,
+            rom=sc.rom_rad,
+            jerk=sc.jerk_rad_s3,
+            reason=sc.reason,
+            context=sc.context,
         )
-        if f.rom_rad < self.cfg.min_rom_rad:
-            self._finish(
-                tr, objective=None, rom=f.rom_rad, jerk=f.jerk_rad_s3, reason="standing still"
-            )
-            return
-        obj = features.objective(
-            f.rom_rad, f.jerk_rad_s3, w_rom=tcfg.w_rom_per_rad, w_jerk=tcfg.w_jerk_s3_per_rad
-        )
-        self._finish(tr, objective=obj, rom=f.rom_rad, jerk=f.jerk_rad_s3)
 
     # --- status, events, liveliness ---------------------------------------------------------
 

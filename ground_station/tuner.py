@@ -35,6 +35,31 @@ Choices (documented here because they change behaviour):
   (only ``seed`` and ``n_startup_trials`` are passed to ``TPESampler``; several of its other
   arguments are deprecated), so nothing needs suppressing.
 * The GP sampler needs torch and is not offered.
+
+Strategies (``strategy=``; compared in docs/tuner.md by ``negdamp sim tune-eval``). The journal
+always holds every trial; what differs is which past windows the proposal is drawn from:
+
+* ``paper``: the paper's optimizer, one TPE study over all history (§II-B), Optuna's random
+  start-up (``n_startup_trials``, 10) first.
+* ``warm``: the same, but the start-up is the three points β = 2.3 (the paper's treadmill β),
+  β_min and β_max, then TPE.
+* ``forget``: warm start, then TPE over only the last ``history`` complete windows (a scratch
+  in-memory study): old terrains stop pulling, and the step cost stops growing.
+* ``context`` (the default): warm start, then TPE over the ``history`` complete windows whose
+  gait *context* (ROM, cadence, stance fraction of their own window:
+  :class:`~ground_station.windowing.Context`) is nearest the latest window's — terrain-agnostic
+  features, no terrain classifier. A terrain seen before brings its own windows back. Contexts
+  are kept in the journal (trial attribute).
+
+  For both, the proposal is kept within ``max_step`` of an *anchor* (a trust region): by default
+  (``anchor="model"``) the β maximizing a quadratic least-squares fit of f(β) over the same
+  windows, so the search stays near what those windows say is best, and a known terrain's best
+  is reached in one move; ``anchor="last"`` is the previous window's β.
+* ``fixed``: β = ``fixed_beta`` every window (the paper's treadmill condition, 2.3).
+
+Random search is ``strategy="paper", sampler="random"``. The proposal of ``forget`` and
+``context`` is enqueued into the real study (``enqueue_trial``), whose own sampler is then random
+and never consulted, so the journal records exactly the β that was applied.
 """
 
 from __future__ import annotations
@@ -50,6 +75,7 @@ import statistics
 import tempfile
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -62,9 +88,12 @@ from optuna.storages import BaseStorage, InMemoryStorage, JournalStorage
 from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FrozenTrial, TrialState
 
+from ground_station.windowing import Context
+
 __all__ = [
     "RESTART_REASON",
     "SAMPLERS",
+    "STRATEGIES",
     "JournalCorruptError",
     "Proposal",
     "RepairReport",
@@ -77,6 +106,12 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 SAMPLERS: Final = ("tpe", "random")
+STRATEGIES: Final = ("paper", "warm", "forget", "context", "fixed")
+WARM_START: Final = (2.3, None, None)
+"""β of the first trials of a warm start: the paper's treadmill β, then β_min and β_max."""
+_CONTEXT_ATTR: Final = "context"
+_CONTEXT_SCALE: Final = (5.0, 10.0, 0.05)
+"""What counts as one unit of gait difference: 5° of ROM, 10 steps/min, 0.05 stance fraction."""
 RESTART_REASON: Final = "ground station restarted"
 _PARAM: Final = "beta"
 _FAIL_ATTR: Final = "fail_reason"
@@ -229,6 +264,12 @@ class Tuner:
         seed: int = 0,
         n_startup_trials: int = 10,
         sampler: str = "tpe",
+        strategy: str = "paper",
+        history: int = 24,
+        fixed_beta: float = 2.3,
+        candidates: int = 24,
+        max_step: float | None = None,
+        anchor: str = "model",
     ) -> None:
         for what, value in (("device_id", device_id), ("user_id", user_id)):
             if not isinstance(value, str) or not _ID_RE.fullmatch(value):
@@ -242,6 +283,33 @@ class Tuner:
         if isinstance(n_startup_trials, bool) or n_startup_trials < 0:
             raise ValueError(f"n_startup_trials must be >= 0, got {n_startup_trials!r}")
         _make_sampler(sampler, seed, n_startup_trials)  # validates the name before any I/O
+        if strategy not in STRATEGIES:
+            raise ValueError(
+                f"unknown tuner strategy {strategy!r}: allowed are {', '.join(STRATEGIES)}"
+            )
+        if isinstance(history, bool) or not isinstance(history, int) or history < 3:
+            raise ValueError(f"history must be an integer >= 3, got {history!r}")
+        if strategy == "fixed" and not (
+            math.isfinite(fixed_beta) and beta_min <= fixed_beta <= beta_max
+        ):
+            raise ValueError(f"fixed_beta must be in [{beta_min}, {beta_max}], got {fixed_beta}")
+        self.strategy = strategy
+        self._history = history
+        if isinstance(candidates, bool) or not isinstance(candidates, int) or candidates < 1:
+            raise ValueError(f"candidates must be a positive integer, got {candidates!r}")
+        self._candidates = candidates
+        if max_step is not None and not (math.isfinite(max_step) and max_step > 0):
+            raise ValueError(f"max_step must be a positive number or None, got {max_step!r}")
+        self._max_step = max_step
+        if anchor not in ("last", "model"):
+            raise ValueError(f"anchor must be 'last' or 'model', got {anchor!r}")
+        self._anchor = anchor
+        self._fixed_beta = float(fixed_beta)
+        self._seed = seed
+        self._n_startup = n_startup_trials
+        self._sampler_name = sampler
+        self._slim_trials: dict[tuple[int, float, float], FrozenTrial] = {}
+        self._contexts: dict[int, tuple[float, ...]] = {}
 
         self._device_id = device_id
         self._user_id = user_id
@@ -297,7 +365,11 @@ class Tuner:
             else len(self._storage.get_all_trials(existing_id, deepcopy=False))
         )
         self.sampler_seed = _resume_seed(seed, n_existing)
-        study_sampler = _make_sampler(sampler, self.sampler_seed, n_startup_trials)
+        # forget/context/fixed enqueue every β: the study's own sampler is never consulted, and
+        # a random one costs nothing per ask (TPE would still scan the whole history).
+        own = sampler if self.strategy in ("paper", "warm") else "random"
+        startup = len(WARM_START) if self.strategy == "warm" else n_startup_trials
+        study_sampler = _make_sampler(own, self.sampler_seed, startup)
         if existing_id is None:
             self._study = optuna.create_study(
                 storage=self._storage,
@@ -356,22 +428,127 @@ class Tuner:
 
     # -- ask / tell -------------------------------------------------------------------------
 
-    def ask(self) -> Proposal:
+    def ask(self, context: Context | None = None) -> Proposal:
         """The β to apply for the next observation window, within [beta_min, beta_max].
 
-        While a trial is pending (asked, not yet told or failed), returns that same proposal.
+        ``context``: the gait features of the latest scored window (``context`` strategy; the
+        others ignore it). While a trial is pending (asked, not yet told or failed), returns
+        that same proposal.
         """
         with self._lock:
             self._check_open()
             if self._pending is not None:
                 return self._pending
+            beta = self._enqueued_beta(context)
+            if beta is not None:
+                self._study.enqueue_trial({_PARAM: beta}, skip_if_exists=False)
             trial = self._study.ask()
             beta = trial.suggest_float(_PARAM, self._beta_min, self._beta_max)
             self._pending = Proposal(trial.number, beta)
             return self._pending
 
-    def tell(self, trial_number: int, objective: float) -> None:
-        """Report the objective f of the window run with that trial's β (maximized, finite)."""
+    def _enqueued_beta(self, context: Context | None) -> float | None:
+        """The strategy's β for the next trial, or None to let the study's sampler draw it."""
+        if self.strategy == "fixed":
+            return self._fixed_beta
+        if self.strategy == "paper":
+            return None
+        trials = self._study.get_trials(deepcopy=False)
+        n = len(trials)
+        if n < len(WARM_START):
+            warm = WARM_START[n]
+            if warm is None:
+                warm = self._beta_min if n == 1 else self._beta_max
+            return min(self._beta_max, max(self._beta_min, warm))
+        if self.strategy == "warm":
+            return None
+        done = [t for t in trials if t.state == TrialState.COMPLETE]
+        if len(done) < len(WARM_START):
+            return None  # the study's random sampler until three windows are scored
+        if self.strategy == "context" and context is not None:
+            chosen = self._nearest(done, context)
+        else:
+            chosen = done[-self._history :]
+        lo, hi = self._beta_min, self._beta_max
+        if self._max_step is not None:
+            # The trust region: TPE searches only within max_step of the anchor, and learns
+            # only from the windows inside it (their β in the region's own distribution).
+            anchor = (
+                self._model_best(chosen)
+                if self._anchor == "model"
+                else float(trials[-1].params.get(_PARAM, 0.5 * (lo + hi)))
+            )
+            lo, hi = max(lo, anchor - self._max_step), min(hi, anchor + self._max_step)
+            chosen = [t for t in chosen if lo <= t.params[_PARAM] <= hi]
+        scratch = optuna.create_study(
+            storage=InMemoryStorage(),
+            sampler=optuna.samplers.TPESampler(
+                seed=_resume_seed(self._seed, n) if n else self._seed,
+                n_startup_trials=len(WARM_START),
+                n_ei_candidates=self._candidates,
+            ),
+            direction="maximize",
+        )
+        scratch.add_trials([self._slim(t, lo, hi) for t in chosen])
+        t = scratch.ask()
+        return float(t.suggest_float(_PARAM, lo, hi))
+
+    def _model_best(self, chosen: list[FrozenTrial]) -> float:
+        """β maximizing a quadratic least-squares fit of f(β) over ``chosen`` (within bounds)."""
+        b = np.asarray([t.params[_PARAM] for t in chosen])
+        f = np.asarray([_value(t) for t in chosen])
+        distinct = len(np.unique(np.round(b, 3)))
+        if distinct < 2:
+            return float(b.mean())
+        with warnings.catch_warnings():
+            # Nearly equal β (clipped at a bound) make a degenerate but still least-squares fit.
+            warnings.simplefilter("ignore", np.exceptions.RankWarning)
+            fit = np.polynomial.Polynomial.fit(b, f, 2 if distinct >= 3 else 1)
+        grid = np.linspace(self._beta_min, self._beta_max, 151)
+        return float(grid[int(np.argmax(fit(grid)))])
+
+    def _slim(self, trial: FrozenTrial, lo: float, hi: float) -> FrozenTrial:
+        """β (in the search interval [lo, hi]) and f only, what TPE reads; cached per interval:
+        copying whole trials dominated the step."""
+        key = (trial.number, lo, hi)
+        slim = self._slim_trials.get(key)
+        if slim is None:
+            if len(self._slim_trials) > 100_000:
+                self._slim_trials.clear()
+            slim = optuna.trial.create_trial(
+                params={_PARAM: trial.params[_PARAM]},
+                distributions={_PARAM: FloatDistribution(lo, hi)},
+                value=_value(trial),
+            )
+            self._slim_trials[key] = slim
+        return slim
+
+    def _nearest(self, done: list[FrozenTrial], context: Context) -> list[FrozenTrial]:
+        """The ``history`` complete trials whose own window's context is nearest ``context``
+        (Euclidean in units of :data:`_CONTEXT_SCALE`; ties to the more recent); trials without
+        a context count as farthest."""
+        rows = np.empty((len(done), 3))
+        for i, t in enumerate(done):
+            c = self._contexts.get(t.number)
+            if c is None:
+                stored = t.user_attrs.get(_CONTEXT_ATTR)
+                if isinstance(stored, list) and len(stored) == 3:
+                    c = tuple(float(x) for x in stored)
+                else:
+                    c = (math.inf,) * 3
+                self._contexts[t.number] = c
+            rows[i] = c
+        d = np.linalg.norm(
+            (rows - np.asarray(context.values())) / np.asarray(_CONTEXT_SCALE), axis=1
+        )
+        # Nearest first, the most recent among equals (lexsort's last key is the primary one).
+        order = np.lexsort((-np.arange(len(done)), d))[: self._history]
+        return [done[i] for i in sorted(order)]
+
+    def tell(self, trial_number: int, objective: float, context: Context | None = None) -> None:
+        """Report the objective f of the window run with that trial's β (maximized, finite),
+        and the gait features of that window (kept with the trial for the ``context``
+        strategy)."""
         if isinstance(objective, bool) or not isinstance(objective, numbers.Real):
             raise ValueError(f"objective must be a real number, got {objective!r}")
         if not math.isfinite(objective):
@@ -382,6 +559,12 @@ class Tuner:
         with self._lock:
             self._check_open()
             self._check_running(trial_number)
+            if context is not None:
+                trial_id = self._storage.get_trial_id_from_study_id_trial_number(
+                    self._study_id, trial_number
+                )
+                self._storage.set_trial_user_attr(trial_id, _CONTEXT_ATTR, context.values())
+                self._contexts[trial_number] = tuple(context.values())
             self._study.tell(trial_number, float(objective))
             self._clear_pending(trial_number)
 
@@ -490,6 +673,14 @@ def _record(trial: FrozenTrial) -> TrialRecord:
     )
 
 
+def _random_context(rng: np.random.Generator) -> Context:
+    return Context(
+        rom_deg=float(rng.uniform(30.0, 65.0)),
+        cadence_spm=float(rng.uniform(70.0, 120.0)),
+        stance_fraction=float(rng.uniform(0.45, 0.6)),
+    )
+
+
 def _synthetic_objective(beta: float) -> float:
     """Smooth concave stand-in for f(β) (paper §II-B), peak at β = 1.9."""
     return -((beta - 1.9) ** 2)
@@ -502,14 +693,18 @@ def step_time_ms(
     sampler: str = "tpe",
     storage: str = "memory",
     n_steps: int = 20,
+    strategy: str = "paper",
+    history: int = 40,
+    max_step: float | None = 0.3,
 ) -> float:
     """Median wall time in ms of one ask+tell after ``n_trials`` completed trials.
 
     ``storage="memory"`` (default): a plain Optuna study on ``optuna.storages.InMemoryStorage``
     with the tuner's sampler, i.e. the optimizer's own cost. ``storage="journal"``: a real
     :class:`Tuner` on a journal file in a temporary directory, i.e. what the ground station pays
-    per window, fsyncs included. The history is pre-filled with ``add_trials`` (seeded uniform β,
-    synthetic objective), then ``n_steps`` timed steps follow. For the benchmark table only.
+    per window, fsyncs included, with ``strategy`` (and its ``history``, ``max_step``). The
+    history is pre-filled with ``add_trials`` (seeded uniform β, synthetic objective, random gait
+    contexts), then ``n_steps`` timed steps follow. For the benchmark table only.
     """
     if n_trials < 0 or n_steps < 1:
         raise ValueError("need n_trials >= 0 and n_steps >= 1")
@@ -520,6 +715,7 @@ def step_time_ms(
             params={_PARAM: b},
             distributions={_PARAM: dist},
             value=_synthetic_objective(b),
+            user_attrs={_CONTEXT_ATTR: _random_context(rng).values()},
         )
         for b in (float(x) for x in rng.uniform(dist.low, dist.high, n_trials))
     ]
@@ -541,13 +737,23 @@ def step_time_ms(
     elif storage == "journal":
         with (
             tempfile.TemporaryDirectory() as tmp,
-            Tuner(Path(tmp), "bench", "bench", seed=seed, sampler=sampler) as tuner,
+            Tuner(
+                Path(tmp),
+                "bench",
+                "bench",
+                seed=seed,
+                sampler=sampler,
+                strategy=strategy,
+                history=history,
+                max_step=max_step,
+            ) as tuner,
         ):
             tuner._study.add_trials(prefill)
             for _ in range(n_steps):
+                ctx = _random_context(rng)
                 t0 = time.perf_counter_ns()
-                proposal = tuner.ask()
-                tuner.tell(proposal.trial_number, _synthetic_objective(proposal.beta))
+                proposal = tuner.ask(ctx)
+                tuner.tell(proposal.trial_number, _synthetic_objective(proposal.beta), ctx)
                 times_ns.append(time.perf_counter_ns() - t0)
     else:
         raise ValueError(f"storage must be 'memory' or 'journal', got {storage!r}")

@@ -164,6 +164,14 @@ class MotorConfig(_Config, frozen=True):
     """Part of the device mass that moves with each thigh."""
 
 
+class TunerStrategy(StrEnum):
+    PAPER = "paper"
+    WARM = "warm"
+    FORGET = "forget"
+    CONTEXT = "context"
+    FIXED = "fixed"
+
+
 class TunerConfig(_Config, frozen=True):
     """The ground station's β optimizer (paper §II-B)."""
 
@@ -182,6 +190,17 @@ class TunerConfig(_Config, frozen=True):
     beta_max: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 2.5
     seed: Annotated[int, msgspec.Meta(ge=0, le=2**32 - 1)] = 0
     n_startup_trials: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 10
+    """Random start-up trials of the ``paper`` strategy (Optuna's TPE default)."""
+    strategy: TunerStrategy = TunerStrategy.CONTEXT
+    """Which past windows propose the next β (docs/tuner.md). The default, ``context``, was chosen
+    on held-out simulated subjects and courses; ``paper`` is the paper's optimizer (one TPE study
+    over all history); :mod:`ground_station.tuner` describes them all."""
+    history: Annotated[int, msgspec.Meta(ge=3, le=10000)] = 80
+    """``forget``/``context``: how many past windows the proposal is drawn from."""
+    max_step: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] | None = 0.2
+    """``forget``/``context``: β moves at most this much from one window to the next."""
+    fixed_beta: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 2.3
+    """``fixed``: the β of every window (the paper's treadmill β)."""
 
 
 Endpoint = Annotated[str, msgspec.Meta(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]

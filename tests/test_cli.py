@@ -125,3 +125,34 @@ def test_recover_rejects_what_is_not_a_recording(tmp_path: Path) -> None:
     _assert_clean_error(proc, "not an MCAP file", str(bad))
     proc = negdamp("recover", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "o.mcap"))
     _assert_clean_error(proc, "missing.mcap")
+
+
+def test_sim_tune_eval_table_json_and_figure(tmp_path: Path) -> None:
+    proc = negdamp(
+        "sim", "tune-eval", "--variants", "paper", "fixed", "--subjects", "1", "--courses", "1",
+        "--course-minutes", "0.75", "--reference-s", "4", "--jobs", "1",
+        "--out", str(tmp_path / "o"), "--json", str(tmp_path / "e.json"),
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads((tmp_path / "e.json").read_text())
+    summaries = {s["variant"]: s for s in data["summaries"]}
+    assert set(summaries) == {"paper", "fixed"}
+    assert summaries["fixed"]["oscillation_mean"] == 0.0
+    assert summaries["fixed"]["runs"] == 1
+    for s in summaries.values():
+        assert s["windows"] >= 15  # 45 s at one window per 2.5 s
+        assert f"{s['regret_mean'] * 1e3:.2f}" in proc.stdout
+    png = (tmp_path / "o" / "tune_eval.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--subjects", "0"], "--subjects must be at least 1"),
+        (["--course-minutes", "-1"], "--course-minutes must be positive"),
+        (["--variants", "gp"], "invalid choice: 'gp'"),
+    ],
+)
+def test_sim_tune_eval_bad_arguments(args: list[str], needle: str) -> None:
+    _assert_clean_error(negdamp("sim", "tune-eval", *args), needle)

@@ -18,7 +18,7 @@ import pytest
 
 from device.backends.sim import SimBackend
 from device.controller import Flag, Mode
-from device.sim.gait import TERRAIN_CODES
+from device.sim.gait import TERRAIN_CODES, OUNoise
 from device.sim.runner import RunLog, simulate
 from ground_station.offline import draw_subjects
 from shared.config import (
@@ -334,3 +334,18 @@ def test_unworn_backend_ignores_torque() -> None:
         a.write(0.0, 0.0)
         b.write(15.0, -15.0)
     assert np.array_equal(a.truth_log().q, b.truth_log().q)
+
+
+def test_noise_grid_stays_bounded_and_output_unchanged() -> None:
+    """An hour of 0.2 s chunks keeps only the last ~30 s of grid points (it once kept them all:
+    40 MB an hour, and a copy of the whole list per chunk), with the same noise as keeping all."""
+    kept = OUNoise(np.random.default_rng(1), 2.0, 3, rate_hz=50.0)
+    everything = OUNoise(np.random.default_rng(1), 2.0, 3, rate_hz=50.0)
+    everything.KEEP_S = 1e9
+    for k in range(3000):  # 600 s
+        t = np.arange(k * 0.2, (k + 1) * 0.2, 0.002)
+        np.testing.assert_array_equal(kept.at(t), everything.at(t))
+    assert len(everything._grid) > 30_000
+    assert len(kept._grid) <= (OUNoise.KEEP_S + 1.0) * 50.0 + 5
+    with pytest.raises(ValueError, match="forgotten"):
+        kept.at(np.array([1.0]))

@@ -159,6 +159,10 @@ class OUNoise:
     The grid rate bounds the bandwidth: slow modulations of the gait use 10 Hz, motor noise more.
     """
 
+    KEEP_S = 30.0
+    """Grid points further back than this before the earliest time asked for are forgotten: the
+    intent is generated forward, and a session of hours must not keep (or copy) them all."""
+
     def __init__(
         self, rng: np.random.Generator, tau_s: float, channels: int, rate_hz: float = 10.0
     ) -> None:
@@ -166,30 +170,46 @@ class OUNoise:
         self._rng = rng
         self._a = math.exp(-1.0 / (self.rate_hz * tau_s))
         self._grid: list[F64] = [rng.standard_normal(channels)]
+        self._base = 0
+        """Grid index of ``_grid[0]``."""
 
     def at(self, t: F64) -> F64:
         """Noise at times ``t`` (s), linearly interpolated: (len(t), channels)."""
         need = math.ceil(float(t[-1]) * self.rate_hz) + 3
-        if need > len(self._grid):
+        have = self._base + len(self._grid)
+        if need > have:
             a, b = self._a, math.sqrt(1.0 - self._a * self._a)
-            eps = b * self._rng.standard_normal((need - len(self._grid), self._grid[0].size))
+            eps = b * self._rng.standard_normal((need - have, self._grid[0].size))
             x = self._grid[-1]
             for e in eps:
                 x = a * x + e
                 self._grid.append(x)
-        # Catmull–Rom interpolation: C¹, so the intent's velocity and acceleration stay smooth.
-        g = np.asarray(self._grid)
+            have = need
         x = t * self.rate_hz
         j = np.floor(x).astype(np.intp)
+        first = int(j.min())
+        if first - 1 < self._base and self._base > 0:
+            raise ValueError(
+                f"noise asked at t = {first / self.rate_hz:.2f} s, forgotten "
+                f"(kept from {self._base / self.rate_hz:.2f} s)"
+            )
+        # Catmull–Rom interpolation: C¹, so the intent's velocity and acceleration stay smooth.
+        g = np.asarray(self._grid)
+        base = self._base
+        p0, p1 = g[np.maximum(j - 1, 0) - base], g[j - base]
+        p2, p3 = g[j + 1 - base], g[np.minimum(j + 2, have - 1) - base]
+        keep_from = first - 1 - math.ceil(self.KEEP_S * self.rate_hz)
+        if keep_from > base:
+            del self._grid[: keep_from - base]
+            self._base = keep_from
         u = (x - j)[:, None]
-        p0, p1 = g[np.maximum(j - 1, 0)], g[j]
-        p2, p3 = g[j + 1], g[np.minimum(j + 2, len(g) - 1)]
-        return 0.5 * (
+        out: F64 = 0.5 * (
             2.0 * p1
             + (p2 - p0) * u
             + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * u * u
             + (3.0 * p1 - p0 - 3.0 * p2 + p3) * u * u * u
         )
+        return out
 
 
 @dataclass(frozen=True, slots=True)

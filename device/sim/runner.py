@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from device.backends.sim import SimBackend, TruthLog
-from device.controller import Mode, Params, State, step
+from device.controller import Measurement, Mode, Output, Params, State, step
 from shared.config import ControllerConfig, CourseConfig, MotorConfig, SubjectConfig
 
 F64 = NDArray[np.float64]
@@ -80,12 +80,15 @@ def simulate(
     duration_s: float | None = None,
     progress: Callable[[int], None] | None = None,
     jit: bool = True,
+    observe: Callable[[int, Measurement, Output], None] | None = None,
 ) -> RunLog:
     """Run ``course`` (or its first ``duration_s``) closed loop and return the full log.
 
     ``worn=False`` is the no-exoskeleton condition: no device mass, no friction, no torque; the
     "encoder" angles then stand in for motion capture. ``progress`` is called with the number of
-    ticks done, about every second of simulated time.
+    ticks done, about every second of simulated time. ``observe(k, measurement, output)`` sees
+    each tick after the controller, and with a callable ``beta`` closes an outer loop (the offline
+    tuner evaluation: what it observes decides the β of later ticks).
     """
     if duration_s is not None and not 0.0 < duration_s <= course.duration_s:
         raise ValueError(
@@ -127,6 +130,8 @@ def simulate(
                 m = read()
                 s, o = step(p, s, m, beta_now, dt, m_mode)
                 write(o.tau_left, o.tau_right)
+                if observe is not None:
+                    observe(k, m, o)
                 ql(m.q_left)
                 qr(m.q_right)
                 vl(m.dq_left)

@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 
 from shared import protocol
-from tests.faults.proxy import Proxy
+from tests.faults.proxy import NO_SHM, Proxy
 from tests.system import Proc, endpoint, free_port, processes, wait_for, wait_listening, windows
 
 pytestmark = pytest.mark.slow
@@ -20,10 +20,13 @@ OUTAGE_S = 5.0
 def test_a_5_s_outage_mid_session_loses_no_telemetry(tmp_path: Path) -> None:
     dev_port, proxy_port = free_port(), free_port()
     proxy = Proxy(proxy_port, dev_port)
+    zcfg = tmp_path / "zenoh.json5"
+    zcfg.write_text(NO_SHM)  # the data itself crosses the proxy, as over Wi-Fi
     try:
         with processes() as procs:
             device = Proc(
                 ["device", "--listen", endpoint(dev_port), "--duration", "26",
+                 "--zenoh-config", str(zcfg),
                  "--summary", str(tmp_path / "device.json")],
                 tmp_path / "device.log",
             )  # fmt: skip
@@ -31,6 +34,7 @@ def test_a_5_s_outage_mid_session_loses_no_telemetry(tmp_path: Path) -> None:
             wait_listening(dev_port)
             ground = Proc(
                 ["ground", "--connect", endpoint(proxy_port), "--out", str(tmp_path / "g"),
+                 "--zenoh-config", str(zcfg),
                  "--study-dir", str(tmp_path / "s"), "--rerun", "off", "--quiet"],
                 tmp_path / "ground.log",
             )  # fmt: skip
@@ -67,6 +71,7 @@ def test_a_5_s_outage_mid_session_loses_no_telemetry(tmp_path: Path) -> None:
     # The window the outage cut short is failed, never scored; tuning resumed after it.
     ws = windows(tmp_path / "g" / "windows.jsonl")
     reasons = [w["reason"] for w in ws if w["state"] == "failed"]
-    assert any(r in ("telemetry outage", "device not assisting", "β changed in window")
-               for r in reasons), reasons  # fmt: skip
+    # (the cut also ends the station's view of the device's liveliness: "device lost")
+    assert any(r in ("telemetry outage", "device not assisting", "β changed in window",
+                     "device lost") for r in reasons), reasons  # fmt: skip
     assert sum(w["state"] == "scored" for w in ws) >= 3
