@@ -765,7 +765,7 @@ def bench_rerun(repeats: int) -> BenchResult:
 FUZZ_CASES = 100_000
 
 
-def bench_fuzz(repeats: int) -> BenchResult:
+def bench_fuzz(repeats: int) -> list[BenchResult]:
     """Every decoder on ≥ 100 000 generated inputs (and config loaders on a tenth as many): no
     crash, no hang; each rejection counted by reason."""
     try:
@@ -777,7 +777,7 @@ def bench_fuzz(repeats: int) -> BenchResult:
     with tempfile.TemporaryDirectory(prefix="negdamp-fuzz-") as tmp:
         out = fuzz.run(FUZZ_CASES, Path(tmp))
     v = out["decoder_verdicts"]
-    return BenchResult(
+    hyp = BenchResult(
         name=(
             f"fuzzing: {out['decoder_inputs']} decoder inputs, {out['config_inputs']} config files"
         ),
@@ -788,6 +788,33 @@ def bench_fuzz(repeats: int) -> BenchResult:
         ratio=None,
         target="no crash, no hang; every rejection with a reason",
         ok=out["decoder_inputs"] >= FUZZ_CASES,
+        repeats=1,
+    )
+    return [hyp, _atheris(10 * FUZZ_CASES)]
+
+
+def _atheris(runs: int) -> BenchResult:
+    """Coverage-guided (libFuzzer) over every decoder, ``runs`` inputs, in a process of its own."""
+    with tempfile.TemporaryDirectory(prefix="negdamp-atheris-") as tmp:
+        out = Path(tmp) / "atheris.json"
+        proc = subprocess.run(
+            [sys.executable, "-m", "ground_station.fuzz_atheris", str(out), f"-runs={runs}",
+             "-max_len=4096", "-seed=1", f"-artifact_prefix={tmp}/"],
+            capture_output=True, text=True, timeout=3600, check=False,
+        )  # fmt: skip
+        if proc.returncode != 0:
+            raise NegdampError(f"atheris found a failing input: {proc.stderr[-2000:]}")
+        got = json.loads(out.read_text())
+    v = got["verdicts"]
+    return BenchResult(
+        name=f"coverage-guided fuzzing (atheris): {got['inputs']} decoder inputs",
+        value=got["seconds"],
+        unit="s",
+        baseline="verdicts: " + ", ".join(f"{k} {n}" for k, n in sorted(v.items())),
+        baseline_value=None,
+        ratio=None,
+        target="no crash, no hang; every rejection with a reason",
+        ok=got["inputs"] >= runs,
         repeats=1,
     )
 

@@ -226,7 +226,15 @@ def run(args: argparse.Namespace) -> int:
             dev_args += ["--subject", args.subject]
         t0 = time.monotonic()
         device = _spawn(dev_args, out / "device.log")
-        device.wait(duration + 60.0)
+        # The device runs its course's ticks; a loop that fell behind takes longer than the
+        # course. Past 20 % more it is stopped, and the run reports so.
+        limit = 1.2 * duration + 60.0
+        try:
+            device.wait(limit)
+        except subprocess.TimeoutExpired:
+            late = True
+        else:
+            late = False
         wall = time.monotonic() - t0
     finally:
         if device is not None:
@@ -234,6 +242,11 @@ def run(args: argparse.Namespace) -> int:
         _stop(ground, 20.0)
         if router is not None:
             _stop(router, 10.0)
+    if late:
+        raise NegdampError(
+            f"the device had not finished its {duration:g} s course after {limit:g} s (its loop "
+            f"fell behind; stopped): see {out}/device.log"
+        )
     if device.returncode != 0:
         raise NegdampError(f"the device exited with code {device.returncode}: see {out}/device.log")
     rec = out / "ground" / "recording.mcap"

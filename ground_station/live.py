@@ -41,7 +41,6 @@ import sys
 import threading
 import time
 import uuid
-import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -301,7 +300,7 @@ class LiveView:
         opts: Options,
         *,
         recording_id: str | None = None,
-        flush_s: float = 0.25,
+        flush_s: float | None = None,
         max_queue: int = 4000,
         decimate: int = 10,
         blocking: bool = False,
@@ -315,7 +314,10 @@ class LiveView:
             raise ValueError("no LiveView when Rerun is off")
         self.opts = opts
         self.rr = rr
-        self.flush_s = flush_s
+        # Each flush sends a chunk per entity. A viewer wants them often; a saved file does not,
+        # and its footer keeps a manifest entry per chunk in memory all session (at 0.25 s,
+        # ~170 MB an hour; at 5 s, a twentieth).
+        self.flush_s = flush_s if flush_s is not None else (5.0 if opts.mode is Mode.SAVE else 0.25)
         self.decimate = decimate
         self.blocking = blocking
         self.clock = clock
@@ -343,9 +345,7 @@ class LiveView:
                 o.path.touch()
             except OSError as exc:
                 raise NegdampError(f"cannot write {o.path}: {exc.strerror}") from None
-            # No footer: its manifest of every chunk grows in memory all session (~170 MB an hour
-            # at this rate of chunks); `rerun rrd optimize` adds one afterwards if wanted.
-            self.rec.save(o.path, write_footer=False)
+            self.rec.save(o.path)
         elif o.mode is Mode.SPAWN:
             # The viewer of the pinned rerun-sdk sits beside this interpreter (the venv's bin),
             # which need not be on PATH.
@@ -668,11 +668,8 @@ def read_rrd(path: Path) -> RrdContents:
     import pyarrow as pa  # type: ignore[import-untyped]  # noqa: PLC0415
     import rerun.chunk as rc  # noqa: PLC0415
 
-    with warnings.catch_warnings():
-        # Sessions are saved without the footer on purpose (LiveView._open_sink): read by a scan.
-        warnings.filterwarnings("ignore", message="RRD file has no footer")
-        reader = rc.RrdReader(path)
-        recs = reader.recordings()
+    reader = rc.RrdReader(path)
+    recs = reader.recordings()
     if not recs:
         raise NegdampError(f"{path}: no recording in this .rrd")
     parts: dict[str, list[Any]] = {}

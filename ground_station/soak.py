@@ -229,8 +229,15 @@ def run_soak(minutes: float, out: Path, *, progress: bool = True) -> SoakResult:
         if proc.poll() is None:
             proc.kill()  # our own child, by its handle
             proc.wait()
+        # The memory trace is kept whatever happened (an hour is not rerun lightly).
+        (out / "trace.json").write_bytes(
+            msgspec.json.encode({"t_s": trace.t_s, "rss_mb": trace.rss_mb})
+        )
     if proc.returncode != 0:
-        raise NegdampError(f"the soak's demo exited with code {proc.returncode} (see {log})")
+        raise NegdampError(
+            f"the soak's demo exited with code {proc.returncode} (see {log}; memory trace in "
+            f"{out / 'trace.json'})"
+        )
     import resource  # noqa: PLC0415 (POSIX only; the soak reads /proc anyway)
 
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0

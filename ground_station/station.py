@@ -147,7 +147,9 @@ class Station:
             self._telemetry = advanced_subscriber(session, keys.ALL_TELEMETRY, 20000)
             self._miss_listener = self._telemetry.sample_miss_listener(self._on_miss)
         self._status = session.declare_subscriber(keys.ALL_STATUS, zenoh.handlers.RingChannel(1000))
-        self._events = session.declare_subscriber(keys.ALL_EVENTS, zenoh.handlers.RingChannel(1000))
+        # Events too come from the device's advanced publisher: what an outage held up (the
+        # device's own "link_lost") is recovered from its cache and logged.
+        self._events = advanced_subscriber(session, keys.ALL_EVENTS, 1000)
         self._alive = session.liveliness().declare_subscriber(
             keys.ALL_DEVICES_ALIVE, zenoh.handlers.RingChannel(1000), history=True
         )

@@ -104,7 +104,7 @@ VARIANTS: dict[str, Variant] = {
             history=TunerConfig().history,
             max_step=TunerConfig().max_step,
             description="the default: warm start, TPE over the 80 windows of the nearest gait "
-            "context, ±0.2 of their fitted best",
+            "context, ±0.1 of their fitted best",
         ),
         Variant(name="random", strategy="paper", sampler="random", description="random search"),
         Variant(name="fixed", strategy="fixed", description="fixed β = 2.3 (paper's treadmill)"),

@@ -310,6 +310,8 @@ class Tuner:
         self._sampler_name = sampler
         self._slim_trials: dict[tuple[int, float, float], FrozenTrial] = {}
         self._contexts: dict[int, tuple[float, ...]] = {}
+        self._rows = np.empty((0, 3))
+        self._rows_last = -1
 
         self._device_id = device_id
         self._user_id = user_id
@@ -523,21 +525,30 @@ class Tuner:
             self._slim_trials[key] = slim
         return slim
 
+    def _context_of(self, t: FrozenTrial) -> tuple[float, ...]:
+        c = self._contexts.get(t.number)
+        if c is None:
+            stored = t.user_attrs.get(_CONTEXT_ATTR)
+            if isinstance(stored, list) and len(stored) == 3:
+                c = tuple(float(x) for x in stored)
+            else:
+                c = (math.inf,) * 3
+            self._contexts[t.number] = c
+        return c
+
     def _nearest(self, done: list[FrozenTrial], context: Context) -> list[FrozenTrial]:
         """The ``history`` complete trials whose own window's context is nearest ``context``
         (Euclidean in units of :data:`_CONTEXT_SCALE`; ties to the more recent); trials without
         a context count as farthest."""
-        rows = np.empty((len(done), 3))
-        for i, t in enumerate(done):
-            c = self._contexts.get(t.number)
-            if c is None:
-                stored = t.user_attrs.get(_CONTEXT_ATTR)
-                if isinstance(stored, list) and len(stored) == 3:
-                    c = tuple(float(x) for x in stored)
-                else:
-                    c = (math.inf,) * 3
-                self._contexts[t.number] = c
-            rows[i] = c
+        # One row per complete trial, in number order; complete trials only ever append (one
+        # trial is pending at a time), so only the new ones are read.
+        rows, last = self._rows, self._rows_last
+        if len(rows) > len(done) or (len(rows) and done[len(rows) - 1].number != last):
+            rows = np.empty((0, 3))
+        fresh = [self._context_of(t) for t in done[len(rows) :]]
+        if fresh:
+            rows = np.vstack([rows, np.asarray(fresh)])
+        self._rows, self._rows_last = rows, done[-1].number
         d = np.linalg.norm(
             (rows - np.asarray(context.values())) / np.asarray(_CONTEXT_SCALE), axis=1
         )

@@ -197,7 +197,7 @@ class TunerConfig(_Config, frozen=True):
     over all history); :mod:`ground_station.tuner` describes them all."""
     history: Annotated[int, msgspec.Meta(ge=3, le=10000)] = 80
     """``forget``/``context``: how many past windows the proposal is drawn from."""
-    max_step: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] | None = 0.2
+    max_step: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] | None = 0.1
     """``forget``/``context``: β moves at most this much from one window to the next."""
     fixed_beta: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 2.3
     """``fixed``: the β of every window (the paper's treadmill β)."""

@@ -256,11 +256,15 @@ class Codec(Generic[M]):
             raise Rejected(Reason.OUT_OF_RANGE if bounds else Reason.SCHEMA, text) from None
         except msgspec.DecodeError as exc:
             raise Rejected(Reason.MALFORMED, str(exc)) from None
+        except UnicodeDecodeError as exc:
+            # msgspec raises this, not DecodeError, for invalid UTF-8 in an object's key
+            # (found by the atheris fuzzer: a β command with the key b'ep\xf8ch').
+            raise Rejected(Reason.MALFORMED, f"invalid UTF-8: {exc}") from None
 
     def _version(self, payload: bytes) -> object:
         try:
             return self._hdr.decode(payload).v
-        except (msgspec.DecodeError, msgspec.ValidationError):
+        except (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError):
             return None
 
     def json_schema(self) -> dict[str, Any]:

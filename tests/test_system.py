@@ -232,6 +232,7 @@ def test_ground_station_killed_device_falls_back_and_study_resumes(tmp_path: Pat
                 return None
 
             t_fb = wait_for("the fallback β = β_min in telemetry", fallback_applied, 5.0)
+            print(f"fallback β_min applied {t_fb - t_kill:.3f} s after the station's SIGKILL")
             assert t_fb - t_kill <= 1.5
             time.sleep(2.0)  # bounded: let the outage show in the loop statistics
             st = obs.last_status()

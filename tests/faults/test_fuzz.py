@@ -3,9 +3,15 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
+import pytest
+
 from ground_station import fuzz
+from shared import protocol
 
 
 def test_decoders_and_loaders_only_ever_accept_or_reject_with_a_reason(tmp_path: Path) -> None:
@@ -16,3 +22,31 @@ def test_decoders_and_loaders_only_ever_accept_or_reject_with_a_reason(tmp_path:
     assert v.get("accepted", 0) > 0
     assert {"malformed", "schema"} <= set(v), v
     assert out["config_verdicts"].get("rejected", 0) > 0
+
+
+# Found by the atheris fuzzer: invalid UTF-8 in an object key made msgspec raise
+# UnicodeDecodeError, which no decoder caught — on cmd/beta, an exception in the device's loop.
+BAD_KEY = b'{"ep\xf8ch":1,"mode":"stop","v":1,"seq":1,"t_mono_s":1.0}'
+
+
+@pytest.mark.parametrize("kind", sorted(fuzz.CODECS))
+def test_invalid_utf8_in_a_key_is_rejected_as_malformed(kind: str) -> None:
+    with pytest.raises(protocol.Rejected) as err:
+        fuzz.CODECS[kind].decode(BAD_KEY)
+    assert err.value.reason == protocol.Reason.MALFORMED
+
+
+def test_coverage_guided_fuzzing_finds_no_crash(tmp_path: Path) -> None:
+    """A short atheris (libFuzzer) run over every decoder from valid seeds; the bench runs
+    100 000 inputs. libFuzzer exits non-zero on any exception or crash."""
+    out = tmp_path / "atheris.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "ground_station.fuzz_atheris", str(out), "-runs=3000",
+         "-max_len=4096", "-seed=1", f"-artifact_prefix={tmp_path}/"],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(out.read_text())
+    assert got["inputs"] >= 3000
+    assert got["verdicts"].get("accepted", 0) > 0
+    assert {"malformed", "schema"} <= set(got["verdicts"]), got

@@ -45,6 +45,7 @@ def test_a_5_s_outage_mid_session_loses_no_telemetry(tmp_path: Path) -> None:
             t_cut = time.monotonic()
             time.sleep(OUTAGE_S)  # the outage itself is what is being tested: its length
             proxy.restore()
+            t_restore = time.monotonic()
             wait_for("the device's end", lambda: not device.alive() or None, 60.0, 0.2)
             assert ground.stop() == 0, ground.output()
             outage_s = time.monotonic() - t_cut
@@ -75,3 +76,21 @@ def test_a_5_s_outage_mid_session_loses_no_telemetry(tmp_path: Path) -> None:
     assert any(r in ("telemetry outage", "device not assisting", "β changed in window",
                      "device lost") for r in reasons), reasons  # fmt: skip
     assert sum(w["state"] == "scored" for w in ws) >= 3
+    # Time to detect and to recover, on the one monotonic clock of this host: the device's
+    # watchdog sees the station gone (its liveliness token vanished with the link) and falls back;
+    # after the link is back it sees the station again; the first window scored after it.
+    events = windows(tmp_path / "g" / "events.jsonl")
+    lost = [e["t_mono_s"] for e in events if e["code"] == "link_lost" and e["t_mono_s"] > t_cut]
+    back = [e["t_mono_s"] for e in events if e["code"] == "link_restored" and e["t_mono_s"] > t_cut]
+    resumed = [w["t_mono_s"] for w in ws if w["state"] == "scored" and w["t_mono_s"] > t_restore]
+    figures = {
+        "samples": len(ticks),
+        "late_batches": d["late_batches"],
+        "detect_s": lost[0] - t_cut,
+        "link_restored_s": back[0] - t_restore,
+        "tuning_resumed_s": resumed[0] - t_restore,
+    }
+    print(json.dumps(figures))
+    assert figures["detect_s"] <= 1.5  # the device falls back within 1.5 s (issue: ≤ 1.5 s)
+    assert figures["link_restored_s"] <= 5.0
+    assert figures["tuning_resumed_s"] <= 10.0
