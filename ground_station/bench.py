@@ -776,21 +776,27 @@ def bench_fuzz(repeats: int) -> list[BenchResult]:
         ) from None
     with tempfile.TemporaryDirectory(prefix="negdamp-fuzz-") as tmp:
         out = fuzz.run(FUZZ_CASES, Path(tmp))
-    v = out["decoder_verdicts"]
-    hyp = BenchResult(
-        name=(
-            f"fuzzing: {out['decoder_inputs']} decoder inputs, {out['config_inputs']} config files"
-        ),
-        value=out["seconds"],
+    hyp = _fuzz_result(
+        f"fuzzing: {out['decoder_inputs']} decoder inputs, {out['config_inputs']} config files",
+        out["seconds"],
+        out["decoder_verdicts"],
+        out["decoder_inputs"] >= FUZZ_CASES,
+    )
+    return [hyp, _atheris(10 * FUZZ_CASES)]
+
+
+def _fuzz_result(name: str, seconds: float, verdicts: dict[str, int], ok: bool) -> BenchResult:
+    return BenchResult(
+        name=name,
+        value=seconds,
         unit="s",
-        baseline="verdicts: " + ", ".join(f"{k} {n}" for k, n in sorted(v.items())),
+        baseline="verdicts: " + ", ".join(f"{k} {n}" for k, n in sorted(verdicts.items())),
         baseline_value=None,
         ratio=None,
         target="no crash, no hang; every rejection with a reason",
-        ok=out["decoder_inputs"] >= FUZZ_CASES,
+        ok=ok,
         repeats=1,
     )
-    return [hyp, _atheris(10 * FUZZ_CASES)]
 
 
 def _atheris(runs: int) -> BenchResult:
@@ -805,17 +811,11 @@ def _atheris(runs: int) -> BenchResult:
         if proc.returncode != 0:
             raise NegdampError(f"atheris found a failing input: {proc.stderr[-2000:]}")
         got = json.loads(out.read_text())
-    v = got["verdicts"]
-    return BenchResult(
-        name=f"coverage-guided fuzzing (atheris): {got['inputs']} decoder inputs",
-        value=got["seconds"],
-        unit="s",
-        baseline="verdicts: " + ", ".join(f"{k} {n}" for k, n in sorted(v.items())),
-        baseline_value=None,
-        ratio=None,
-        target="no crash, no hang; every rejection with a reason",
-        ok=got["inputs"] >= runs,
-        repeats=1,
+    return _fuzz_result(
+        f"coverage-guided fuzzing (atheris): {got['inputs']} decoder inputs",
+        got["seconds"],
+        got["verdicts"],
+        got["inputs"] >= runs,
     )
 
 
