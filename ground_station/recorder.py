@@ -166,8 +166,8 @@ class Recorder:
         # recovered from the device's cache and recorded too (the plain subscriber never sees
         # recovered samples; it records everything else).
         self._recovering = [
-            advanced_subscriber(session, keys.ALL_TELEMETRY, 0, self._on_sample),
-            advanced_subscriber(session, keys.ALL_EVENTS, 0, self._on_sample),
+            advanced_subscriber(session, keys.ALL_TELEMETRY, self._on_sample),
+            advanced_subscriber(session, keys.ALL_EVENTS, self._on_sample),
         ]
         self._stop = threading.Event()
         self.error: str | None = None

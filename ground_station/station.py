@@ -95,9 +95,9 @@ class DeviceTrack:
     store: dict[str, list[np.ndarray]] = field(default_factory=dict)
     window_count: int = 0
     late_batches: int = 0
+    """Batches that arrived more than LATE_S after the fastest (held up, or recovered)."""
     min_offset: float = float("inf")
     """Least (station clock − device clock) seen: latency + the clocks' difference."""
-    """Batches that arrived more than LATE_S after the fastest (held up, or recovered)."""
 
 
 class Station:
@@ -144,12 +144,16 @@ class Station:
                 keys.ALL, zenoh.handlers.RingChannel(20000)
             )
         else:
-            self._telemetry = advanced_subscriber(session, keys.ALL_TELEMETRY, 20000)
+            self._telemetry = advanced_subscriber(
+                session, keys.ALL_TELEMETRY, zenoh.handlers.RingChannel(20000)
+            )
             self._miss_listener = self._telemetry.sample_miss_listener(self._on_miss)
         self._status = session.declare_subscriber(keys.ALL_STATUS, zenoh.handlers.RingChannel(1000))
         # Events too come from the device's advanced publisher: what an outage held up (the
         # device's own "link_lost") is recovered from its cache and logged.
-        self._events = advanced_subscriber(session, keys.ALL_EVENTS, 1000)
+        self._events = advanced_subscriber(
+            session, keys.ALL_EVENTS, zenoh.handlers.RingChannel(1000)
+        )
         self._alive = session.liveliness().declare_subscriber(
             keys.ALL_DEVICES_ALIVE, zenoh.handlers.RingChannel(1000), history=True
         )
@@ -322,11 +326,11 @@ class Station:
         now = self.clock()
         tr = self._track(dev)
         gap = tr.last_seq and b.seq != tr.last_seq + 1
-        # Recovered after an outage (it arrives late, in order): complete for the recording, but
-        # a window that spans the outage saw no β feedback in time; it fails (paper §II-B: one
-        # uninterrupted window per trial).
         # Lateness against the fastest arrival so far: the two monotonic clocks need not be
-        # comparable (other hosts), only steady. Observing (a replay) judges nothing.
+        # comparable (other hosts), only steady. Held up (LATE_S): counted, kept out of the
+        # latency figures. Recovered after an outage (OUTAGE_LATENESS_S, in order): complete for
+        # the recording, but the window spanning the outage fails (paper §II-B: one uninterrupted
+        # window per trial). Observing (a replay) judges nothing.
         offset = now - b.t_mono_s
         tr.min_offset = min(tr.min_offset, offset)
         held = offset - tr.min_offset
@@ -340,7 +344,7 @@ class Station:
         tr.batches += 1
         tr.samples += len(b)
         if not late:
-            tr.latencies_s.append(now - b.t_mono_s)
+            tr.latencies_s.append(offset)
         if self.viewer is not None:
             self.viewer.telemetry(b)
         if self.keep:
@@ -361,7 +365,7 @@ class Station:
         b: protocol.TelemetryBatch,
         now: float,
         gap: bool,
-        late: bool = False,
+        outage: bool,
     ) -> None:
         w = tr.window
         if w is None:
@@ -370,7 +374,7 @@ class Station:
         if gap and w.phase != "wait":
             self._finish(tr, objective=None, rom=None, jerk=None, reason="telemetry gap")
             return
-        if late and w.phase != "wait":
+        if outage and w.phase != "wait":
             self._finish(tr, objective=None, rom=None, jerk=None, reason="telemetry outage")
             return
         terrain = b.truth.terrain if b.truth is not None else None

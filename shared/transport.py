@@ -84,15 +84,14 @@ def zenoh_from_args(base: ZenohConfig, args: argparse.Namespace) -> ZenohConfig:
     return convert(data, ZenohConfig, source="command line")
 
 
-def advanced_subscriber(
-    session: zenoh.Session, key: str, capacity: int, callback: Any = None
-) -> Any:
-    """Zenoh's advanced subscriber into a ring channel: the history of publishers that appear
-    (or reappear after an outage) and recovery of missed samples, driven by their heartbeats."""
+def advanced_subscriber(session: zenoh.Session, key: str, handler: Any) -> Any:
+    """Zenoh's advanced subscriber into ``handler`` (a ring channel, or a callback): the history
+    of publishers that appear (or reappear after an outage) and recovery of missed samples,
+    driven by their heartbeats."""
     return ze.declare_advanced_subscriber(
         session,
         key,
-        callback if callback is not None else zenoh.handlers.RingChannel(capacity),
+        handler,
         history=ze.HistoryConfig(detect_late_publishers=True),
         recovery=ze.RecoveryConfig(heartbeat=True, periodic_queries=None),
         subscriber_detection=True,
