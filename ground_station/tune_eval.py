@@ -24,6 +24,7 @@ default is made on one set of seeds and checked on another (docs/tuner.md).
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 import statistics
@@ -247,7 +248,6 @@ def run_one(
     *,
     seed: int,
     tuner_cfg: TunerConfig | None = None,
-    study_dir: Path | None = None,
 ) -> RunResult:
     """One variant on one subject and course: the live loop minus the network (see module doc)."""
     cfg = tuner_cfg or TunerConfig()
@@ -258,8 +258,12 @@ def run_one(
     latency = round(LINK_LATENCY_S * fs)
     slew = device.beta_slew_per_s * dt
     bouts = _bouts(course)
-    codes = np.array([TERRAIN_CODES.index(Terrain(b[2])) for b in bouts], dtype=np.int64)
-    ends = np.array([b[1] for b in bouts])
+    codes = [TERRAIN_CODES.index(Terrain(b[2])) for b in bouts]
+    ends = [b[1] for b in bouts]
+
+    def terrain_at(t: float) -> int:
+        return codes[min(len(codes) - 1, bisect.bisect_right(ends, t))]
+
     records: list[WindowRecord] = []
     ctx: list[Context | None] = [None]
     # Device side: the command in flight, the accepted one, the applied β (slew-limited).
@@ -268,9 +272,8 @@ def run_one(
     seq = [0]
 
     tmp = tempfile.TemporaryDirectory(prefix="negdamp-eval-", dir=_fast_tmp())
-    where = Path(tmp.name) if study_dir is None else study_dir
     tuner = Tuner(
-        where,
+        Path(tmp.name),
         "eval",
         f"{variant.name}-{subject.subject_id}-{seed}",
         beta_min=cfg.beta_min,
@@ -306,7 +309,7 @@ def run_one(
         t_start = w.t[0] if w.t else w.applied_t
         t_end = w.t[-1] if w.t else k * dt
         code = w.dominant_terrain()
-        terr = TERRAIN_CODES[code].value if code is not None else _terrain_at(bouts, t_end)
+        terr = TERRAIN_CODES[terrain_at(t_end) if code is None else code].value
         command(k)
         records.append(
             WindowRecord(
@@ -335,7 +338,6 @@ def run_one(
     def observe(k: int, m: Measurement, o: Output) -> None:
         w = window[0]
         t = k * dt
-        code = int(codes[min(len(codes) - 1, int(np.searchsorted(ends, t, side="right")))])
         ev = w.feed(
             cfg,
             fs,
@@ -349,7 +351,7 @@ def run_one(
             o.dq_filt_left,
             o.dq_filt_right,
             o.flags,
-            code,
+            terrain_at(t),
         )
         if ev is Feed.FAILED:
             finish(w, k, None, w.fail_reason, None)
@@ -370,13 +372,6 @@ def _fast_tmp() -> str | None:
     """Studies of the evaluation on tmpfs when there is one (the journal's fsyncs are free)."""
     shm = Path("/dev/shm")
     return str(shm) if shm.is_dir() else None
-
-
-def _terrain_at(bouts: list[tuple[float, float, str]], t: float) -> str:
-    for a, b, terr in bouts:
-        if a <= t < b:
-            return terr
-    return bouts[-1][2]
 
 
 def summarize(

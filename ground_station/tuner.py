@@ -306,8 +306,6 @@ class Tuner:
         self._anchor = anchor
         self._fixed_beta = float(fixed_beta)
         self._seed = seed
-        self._n_startup = n_startup_trials
-        self._sampler_name = sampler
         self._slim_trials: dict[tuple[int, float, float], FrozenTrial] = {}
         self._contexts: dict[int, tuple[float, ...]] = {}
         self._rows = np.empty((0, 3))
