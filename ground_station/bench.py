@@ -468,8 +468,8 @@ print(pct, n[0])
 def _live_recorder_cpu() -> tuple[float, float]:
     """``negdamp record`` as its own process, recording a 500 Hz device over loopback Zenoh for
     30 s: the CPU of the recorder process (its session, Zenoh's delivery, the writing); then,
-    beside the same device, a bare Zenoh session that only counts the same messages (10 s)."""
-    from ground_station.cli_demo import free_port, wait_listening  # noqa: PLC0415
+    beside the same device, a bare Zenoh session that only counts the same messages (8 s)."""
+    from ground_station.cli_demo import free_port, stop_child, wait_listening  # noqa: PLC0415
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -514,12 +514,7 @@ def _live_recorder_cpu() -> tuple[float, float]:
                 raise NegdampError(f"bare subscriber failed: {bare.stderr.strip()[-300:]}")
             bare_cpu = float(bare.stdout.split()[0])
         finally:
-            device.send_signal(2)
-            try:
-                device.wait(20)
-            except subprocess.TimeoutExpired:
-                device.kill()
-                device.wait()
+            stop_child(device, 20.0)
     return cpu, bare_cpu
 
 

@@ -121,7 +121,7 @@ def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
         )
 
 
-def _stop(proc: subprocess.Popen[bytes], timeout_s: float) -> int:
+def stop_child(proc: subprocess.Popen[bytes], timeout_s: float) -> int:
     """SIGINT, then SIGKILL if it does not exit in time (only our own child, by its PID)."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
@@ -238,10 +238,10 @@ def run(args: argparse.Namespace) -> int:
         wall = time.monotonic() - t0
     finally:
         if device is not None:
-            _stop(device, 10.0)
-        _stop(ground, 20.0)
+            stop_child(device, 10.0)
+        stop_child(ground, 20.0)
         if router is not None:
-            _stop(router, 10.0)
+            stop_child(router, 10.0)
     if late:
         raise NegdampError(
             f"the device had not finished its {duration:g} s course after {limit:g} s (its loop "

@@ -87,11 +87,16 @@ class Trace:
     rss_mb: dict[str, list[float]] = field(default_factory=lambda: {r: [] for r in ROLES})
 
 
+def warm_from_s(t_s: list[float]) -> float:
+    """Where the warm-up ends in a trace: 5 minutes, or a quarter of a shorter soak."""
+    return min(WARMUP_S, 0.25 * max(t_s, default=0.0))
+
+
 def growth_mb_per_h(t_s: list[float], mb: list[float]) -> float | None:
     """Least-squares slope of memory against time after the warm-up, MB per hour."""
     t = np.asarray(t_s)
     m = np.asarray(mb)
-    keep = (t >= min(WARMUP_S, 0.25 * t.max(initial=0.0))) & np.isfinite(m)
+    keep = (t >= warm_from_s(t_s)) & np.isfinite(m)
     if keep.sum() < 3:
         return None
     slope = np.polyfit(t[keep], m[keep], 1)[0]
@@ -249,7 +254,7 @@ def run_soak(minutes: float, out: Path, *, progress: bool = True) -> SoakResult:
         vals = [
             (t, v)
             for t, v in zip(trace.t_s, trace.rss_mb[role], strict=True)
-            if math.isfinite(v) and t >= min(WARMUP_S, 0.25 * seconds)
+            if math.isfinite(v) and t >= warm_from_s(trace.t_s)
         ]
         return vals[pick][1] if vals else None
 
