@@ -61,7 +61,8 @@ def iter_messages(path: Path) -> Iterator[Recorded]:
         try:
             reader = make_reader(f)
             summary = reader.get_summary()
-        except (McapError, ValueError, EOFError):
+        except (McapError, ValueError, EOFError, struct.error):
+            # No summary to trust (struct.error: cut inside a fixed-size field, read raw).
             summary = None
         f.seek(0)
         if summary is None:  # unfinished (crashed) file: read the records in order
@@ -75,7 +76,6 @@ def iter_messages(path: Path) -> Iterator[Recorded]:
                     )
                 yield Recorded(channel.topic, msg.log_time, msg.publish_time, msg.data)
         except (McapError, EOFError, struct.error) as exc:
-            # struct.error: a file cut inside a record's fixed-size fields (mcap reads them raw).
             if summary is not None:
                 raise NegdampError(f"{path}: corrupt at byte {f.tell()}: {exc}") from None
             # A truncated file ends here; what came before is kept.

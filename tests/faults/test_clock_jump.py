@@ -149,8 +149,8 @@ def _records_telemetry(path: Path) -> bool:
     """Whether the recording being written holds telemetry yet (read up to where it ends)."""
     try:
         return any(m.topic.endswith("/telemetry") for m in recording.iter_messages(path))
-    except (NegdampError, OSError, struct.error):  # the loader lets struct.error through when
-        return False  # the file ends inside a message index
+    except (NegdampError, OSError):
+        return False
 
 
 def _faked_times(path: Path) -> np.ndarray:
