@@ -18,6 +18,7 @@ from device.link import ZenohLink
 from device.runtime import DeviceCore, cpu_seconds, run_loop, shutdown
 from device.timing import (
     REALTIME_PRIORITY,
+    CpuLatencyRequest,
     LoopTimer,
     MonotonicClock,
     lock_memory,
@@ -65,6 +66,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help=f"run the loop thread under SCHED_FIFO {REALTIME_PRIORITY}: auto (when permitted; "
         "default), on (refuse to start otherwise), off",
+    )
+    parser.add_argument(
+        "--cpu-latency",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="hold the CPUs' wake-up latency at 0 µs while the loop runs (PM QoS, "
+        "/dev/cpu_dma_latency): idle CPUs poll instead of halting, so deadlines and ticks do not "
+        "pay an idle exit (docs/benchmarks.md: it halved the per-tick work on the development VM "
+        "at some hours, not at others); costs power. auto (when permitted; default), on (refuse "
+        "to start otherwise), off",
     )
     add_zenoh_arguments(parser)
 
@@ -159,6 +170,19 @@ def run_cmd(args: argparse.Namespace) -> int:
             print(
                 f"negdamp device: warning: {why_not}; the loop runs unprioritised", file=sys.stderr
             )
+    qos: CpuLatencyRequest | None = None
+    if args.cpu_latency != "off":
+        qos = CpuLatencyRequest(0)
+        if qos.held:
+            realtime += "; CPU wake-up latency held at 0 µs"
+        elif args.cpu_latency == "on":
+            for link in links:
+                link.close()
+            session.close()
+            raise NegdampError(f"--cpu-latency on: {qos.why_not}")
+        else:
+            realtime += f"; CPU wake-up latency not held: {qos.why_not}"
+            print(f"negdamp device: warning: {qos.why_not}", file=sys.stderr)
     if args.mlock:
         unlocked = lock_memory()
         realtime += f"; memory not locked: {unlocked}" if unlocked else "; memory locked"
@@ -175,6 +199,8 @@ def run_cmd(args: argparse.Namespace) -> int:
         run_loop(cores, timer, clock, duration_s=args.duration, should_stop=stop)
     finally:
         shutdown(cores, timer, clock)
+        if qos is not None:
+            qos.close()
         stats = timer.stats()
         finals = [core.status(clock.now(), timer, 0.0) for core in cores]
         for link, final in zip(links, finals, strict=True):

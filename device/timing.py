@@ -24,6 +24,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,7 +34,9 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "CPU_LATENCY_QOS",
     "Clock",
+    "CpuLatencyRequest",
     "CyclictestError",
     "CyclictestResult",
     "FakeClock",
@@ -482,13 +485,16 @@ def run_cyclictest(
     *,
     histogram_max_us: int = 10_000,
     late_threshold_us: int = 1000,
+    priority: int | None = None,
 ) -> CyclictestResult | None:
     """Measure the machine's timer latency with cyclictest; ``None`` if it is not installed.
 
-    Runs one SCHED_OTHER thread (like the Python loop, so the two are comparable) on absolute
-    ``clock_nanosleep`` wake-ups every ``interval_us`` for ``duration_s`` (``-l`` loops), with
-    ``--default-system`` so that cyclictest does not hold ``/dev/cpu_dma_latency`` at 0 during its
-    run and measure a better machine than the loop runs on. Never hangs: the subprocess is killed
+    Runs one thread on absolute ``clock_nanosleep`` wake-ups every ``interval_us`` for
+    ``duration_s`` (``-l`` loops), under SCHED_FIFO ``priority`` (``-p``) or, with None,
+    SCHED_OTHER — give it the policy the loop it is compared with got, so the two are comparable.
+    ``--default-system``: cyclictest does not hold ``/dev/cpu_dma_latency`` at 0 itself; whoever
+    compares decides that (:class:`CpuLatencyRequest`), so that it does not measure a better
+    machine than the loop runs on. Never hangs: the subprocess is killed
     after ``duration_s + 10`` s (:class:`CyclictestError`). Debian package: ``rt-tests``.
     """
     exe = shutil.which("cyclictest")
@@ -507,6 +513,7 @@ def run_cyclictest(
         str(loops),
         "-h",
         str(histogram_max_us),
+        *(() if priority is None else ("-p", str(priority))),
     )
     try:
         proc = subprocess.run(
@@ -554,3 +561,64 @@ def lock_memory() -> str | None:
         err = ctypes.get_errno()
         return f"mlockall not permitted ({os.strerror(err)})"
     return None
+
+
+CPU_LATENCY_QOS = "/dev/cpu_dma_latency"
+"""Linux's PM QoS interface for the CPUs' wake-up latency: a request holds while its file
+descriptor is open, and the kernel honours the smallest request of all processes."""
+
+
+class CpuLatencyRequest:
+    """Hold the CPUs' wake-up latency at ``max_us`` (PM QoS, ``/dev/cpu_dma_latency``) until
+    :meth:`close` — what real-time Linux setups do for a control loop, and what cyclictest does by
+    default while it measures.
+
+    At 0 µs the idle CPUs poll instead of halting. On the development VM a halted vCPU is given
+    back to the host, and waking it for the next deadline costs an exit and a cold cache. One
+    morning, with the request held, the live loop's per-tick work median fell from 24–42 µs to
+    15–18 µs (six interleaved 10 s runs each, ``negdamp device --duration 10``) and a paced
+    replay's timing error p99 from 0.5–2.3 ms to 0.16–0.24 ms; an hour later the same comparison
+    showed no difference in work (27–41 µs either way): the host decides. The price is power: an
+    idle core spins (on a VM, the host sees both vCPUs busy), though any runnable thread still
+    gets the CPU at once.
+
+    Construction never raises: if the request cannot be made (no such file outside Linux, not
+    permitted without root or a udev rule granting write access), :attr:`why_not` says why and
+    nothing is held.
+    """
+
+    def __init__(self, max_us: int = 0, path: str = CPU_LATENCY_QOS) -> None:
+        if not 0 <= max_us <= 2**31 - 1:
+            raise ValueError(f"max_us must be 0 … 2³¹−1, got {max_us}")
+        self.max_us = max_us
+        self.why_not: str | None = None
+        self._fd: int | None = None
+        try:
+            fd = os.open(path, os.O_WRONLY)
+        except OSError as exc:
+            self.why_not = f"cannot request a CPU wake-up latency ({path}: {exc.strerror})"
+            return
+        try:
+            # The kernel reads a native signed 32-bit number of microseconds.
+            os.write(fd, max_us.to_bytes(4, sys.byteorder, signed=True))
+        except OSError as exc:
+            os.close(fd)
+            self.why_not = f"cannot request a CPU wake-up latency ({path}: {exc.strerror})"
+            return
+        self._fd = fd
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def close(self) -> None:
+        """Withdraw the request (also done by the kernel when the process exits)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> CpuLatencyRequest:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

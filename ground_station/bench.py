@@ -27,7 +27,13 @@ from scipy import signal
 
 from device.controller import Measurement, Mode, Params, State, step
 from device.sim.runner import simulate
-from device.timing import MonotonicClock, naive_sleep_loop, run_cyclictest
+from device.timing import (
+    REALTIME_PRIORITY,
+    CpuLatencyRequest,
+    MonotonicClock,
+    naive_sleep_loop,
+    run_cyclictest,
+)
 from ground_station import offline, soak
 from ground_station.output import run_dir, table, write_json
 from ground_station.recorder import McapSink
@@ -292,10 +298,17 @@ def _demo(
 
 def bench_system(repeats: int) -> list[BenchResult]:
     """The two-process demo over Zenoh, then a naive ``time.sleep`` loop and cyclictest for the
-    same time, one after the other in this run: the device's timing next to the machine's floor."""
+    same time, one after the other in this run: the device's timing next to the machine's floor.
+    The baselines run under the CPU wake-up latency request the device holds by default
+    (:class:`CpuLatencyRequest`, when permitted), and cyclictest under the scheduling policy the
+    device's loop got, so that all three measure the same machine."""
     s, _ = _demo(SYSTEM_SECONDS)
-    naive = naive_sleep_loop(0.002, min(SYSTEM_SECONDS, 20.0), MonotonicClock())
-    cyc = run_cyclictest(min(SYSTEM_SECONDS, 20.0))
+    fifo = str(s.get("device_scheduling") or "").startswith("SCHED_FIFO")
+    with CpuLatencyRequest(0):
+        naive = naive_sleep_loop(0.002, min(SYSTEM_SECONDS, 20.0), MonotonicClock())
+        cyc = run_cyclictest(
+            min(SYSTEM_SECONDS, 20.0), priority=REALTIME_PRIORITY if fifo else None
+        )
     dev_late = 100.0 * s["late_fraction"]
     naive_late = 100.0 * naive.late_fraction
     cyc_late = None if cyc is None else 100.0 * cyc.late_fraction
@@ -316,7 +329,11 @@ def bench_system(repeats: int) -> list[BenchResult]:
             name="ticks > 1 ms late (demo)",
             value=dev_late,
             unit="%",
-            baseline="cyclictest (machine floor)" if cyc else "cyclictest not installed",
+            baseline=(
+                f"cyclictest{' SCHED_FIFO' if fifo else ''} (machine floor)"
+                if cyc
+                else "cyclictest not installed"
+            ),
             baseline_value=cyc_late,
             ratio=ratio,
             target=f"≤ 0.5 % and ≤ 5× cyclictest; naive loop {naive_late:.2f} %",

@@ -109,6 +109,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=[s.value for s in TunerStrategy],
         help=f"tuner strategy (default {TunerConfig().strategy.value}; docs/tuner.md)",
     )
+    parser.add_argument(
+        "--cpu-latency",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="the device's CPU wake-up latency request (see negdamp device --help; default auto)",
+    )
     parser.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
     live.add_arguments(parser, headless_default="save OUT/session.rrd")
 
@@ -219,6 +225,8 @@ def run(args: argparse.Namespace) -> int:
             str(out / "device_summary.json"),
             "--count",
             str(args.devices),
+            "--cpu-latency",
+            args.cpu_latency,
         ]
         if args.course:
             dev_args += ["--course", args.course]
@@ -296,6 +304,7 @@ def build_summary(
         "work_us_p50": dev["work_us_p50"],
         "work_us_p99": dev["work_us_p99"],
         "device_cpu_pct": dev.get("cpu_pct"),
+        "device_scheduling": dev.get("realtime"),
         "samples_sent": dev["telemetry_samples"],
         "samples_received": g.get("samples_received", 0),
         "telemetry_dropped_batches": dev["telemetry_dropped"],
@@ -368,7 +377,8 @@ def print_summary(s: dict[str, Any]) -> None:
     print(f"""
 ticks {s["ticks"]}   mean rate {s["mean_rate_hz"]:.2f} Hz   late (> 1 ms) {s["late_ticks"]} \
 ({100 * s["late_fraction"]:.2f} %)   max lateness {s["max_lateness_ms"]:.1f} ms
-per-tick work p50 {s["work_us_p50"]:.1f} µs, p99 {s["work_us_p99"]:.1f} µs
+per-tick work p50 {s["work_us_p50"]:.1f} µs, p99 {s["work_us_p99"]:.1f} µs   loop \
+{s.get("device_scheduling") or "—"}
 samples sent {s["samples_sent"]}   received {s["samples_received"]}   gaps \
 {s["telemetry_gaps"]}   dropped batches {s["telemetry_dropped_batches"]}
 telemetry latency p50 {f(s["latency_ms_p50"])} ms, p99 {f(s["latency_ms_p99"])} ms

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from device.timing import set_realtime
+from device.timing import CpuLatencyRequest, set_realtime
 from ground_station import live
 from ground_station.output import table, write_json
 from ground_station.recording import load
@@ -80,11 +80,14 @@ def run(args: argparse.Namespace) -> int:
     if args.to == "rerun":
         return _to_rerun(args, path)
     args.speed = 1.0 if args.speed is None else args.speed
-    session = open_session(zenoh_from_args(ZenohConfig(), args))
+    # Paced replay: this thread sends on time under SCHED_FIFO, and so do Zenoh's threads,
+    # started after it by the session below and inheriting the policy (a sample is only on time
+    # once Zenoh's transmit thread has written it); the CPUs poll rather than halt while it runs,
+    # as the device's do. Best effort: unprivileged, it runs as is.
+    qos = CpuLatencyRequest(0) if args.speed > 0 else None
     if args.speed > 0:
-        # Paced replay: this thread sends on time, like the device's loop (Zenoh's threads,
-        # created above, keep the ordinary policy). Best effort: unprivileged, it runs as is.
         set_realtime()
+    session = open_session(zenoh_from_args(ZenohConfig(), args))
     try:
         time.sleep(0.5)  # let subscribers on the other end see our publishers' routes
         t0 = time.monotonic()
@@ -93,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
         )
     finally:
         session.close()
+        if qos is not None:
+            qos.close()
     print(
         f"negdamp replay: {n} messages republished in {time.monotonic() - t0:.1f} s",
         file=sys.stderr,

@@ -51,6 +51,7 @@ def test_systemd_units_install_and_verify_cleanly(tmp_path: Path) -> None:
     dev = _unit(tmp_path / "negdamp-device.service")["Service"]
     assert dev["ExecStart"].startswith(f"{ROOT}/.venv/bin/negdamp device ")
     assert "--realtime auto" in dev["ExecStart"]
+    assert "--cpu-latency auto" in dev["ExecStart"]
     assert "--mlock" in dev["ExecStart"]
     assert dev["KillSignal"] == "SIGINT"  # the device slews torque to zero on SIGINT
     assert dev["Restart"] == "on-failure"

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import gc
 import itertools
 import json
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -14,9 +15,7 @@ import pytest
 from mcap.reader import make_reader
 
 from shared import keys, protocol
-from shared.config import ZenohConfig
 from shared.protocol import DeviceFlag
-from shared.transport import open_session
 from tests.conftest import negdamp
 from tests.rerun_checks import check_session_rrd
 from tests.system import (
@@ -481,55 +480,113 @@ def test_replay_to_zenoh_keeps_the_recorded_timing(tmp_path: Path) -> None:
         for _, _, msg in make_reader(f).iter_messages(topics=["negdamp/exo1/telemetry"]):
             recorded.append((msg.log_time, protocol.TELEMETRY.decode(msg.data).seq))
     assert len(recorded) > 200
-    # Replay it at speed 1 to a listening observer and compare inter-message timing.
+    # Replay it at speed 1 to a listening receiver, three times, and compare inter-message timing.
     # Both ends on Zenoh's low-latency unicast transport (deploy/zenoh/lowlatency.json5): the
-    # default transport's own loopback p99 is 2–4 ms on this VM (STACK.md).
+    # default transport's own loopback p99 is 2–4 ms on this VM (STACK.md). The receiver is a
+    # small process of its own under SCHED_FIFO (tests/stamp_receiver.py): stamping inside this
+    # process, under the ordinary scheduler, measured its own stalls (p99 3.5 ms with two CPU hogs
+    # beside it, against 0.6 ms for the same replay stamped by the receiver process).
     port2 = free_port()
     lowlat = str(Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "lowlatency.json5")
-    session = open_session(ZenohConfig(listen=[endpoint(port2)], config_file=lowlat))
-    raw: list[tuple[float, bytes]] = []
-    # This test process is the receiver: after hundreds of tests its heap is large, and a full
-    # garbage collection triggered from the callback stalls it for milliseconds — its own
-    # pauses, not the replay's. No collections while measuring.
-    gc.collect()
-    gc.disable()
-    sub = session.declare_subscriber(  # the callback only stamps and keeps the bytes
-        "replayed/negdamp/exo1/telemetry",
-        lambda s: raw.append((time.monotonic(), s.payload.to_bytes())),
-    )
-    try:
-        proc = negdamp(
-            "replay",
-            str(rec),
-            "--to",
-            "zenoh",
-            "--speed",
-            "1",
-            "--prefix",
-            "replayed",
-            "--connect",
-            endpoint(port2),
-            "--zenoh-config",
-            lowlat,
-            timeout=120,
-        )
-        assert proc.returncode == 0, proc.stderr
-        wait_for("every replayed batch", lambda: len(raw) >= len(recorded), 10.0)
-    finally:
-        gc.enable()
-        sub.undeclare()
-        session.close()
-    arrivals = [(t, protocol.TELEMETRY.decode(b).seq) for t, b in raw]
-    assert [q for _, q in arrivals] == [q for _, q in recorded]
+    stamps = tmp_path / "arrivals.txt"
+    receiver_log = tmp_path / "receiver.log"
+    with (
+        receiver_log.open("w") as log,
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tests.stamp_receiver",
+                "--listen",
+                endpoint(port2),
+                "--key",
+                "replayed/negdamp/exo1/telemetry",
+                "--count",
+                str(REPLAYS * len(recorded)),
+                "--out",
+                str(stamps),
+                "--config-file",
+                lowlat,
+                "--timeout",
+                "150",
+            ],
+            cwd=Path(__file__).resolve().parents[1],
+            stdout=subprocess.PIPE,
+            stderr=log,
+            text=True,
+        ) as receiver,
+    ):
+        try:
+            assert receiver.stdout is not None
+            assert receiver.stdout.readline().startswith("ready"), receiver_log.read_text()
+            wait_listening(port2)
+            for _ in range(REPLAYS):
+                proc = negdamp(
+                    "replay",
+                    str(rec),
+                    "--to",
+                    "zenoh",
+                    "--speed",
+                    "1",
+                    "--prefix",
+                    "replayed",
+                    "--connect",
+                    endpoint(port2),
+                    "--zenoh-config",
+                    lowlat,
+                    timeout=120,
+                )
+                assert proc.returncode == 0, proc.stderr
+            assert receiver.wait(30) == 0, receiver_log.read_text()
+        finally:
+            if receiver.poll() is None:
+                receiver.kill()
+    lines = (ln.split() for ln in stamps.read_text().splitlines())
+    arrivals = [(float(t), int(q)) for t, q in lines]
+    n = len(recorded)
     rec_dt = np.diff([t for t, _ in recorded]) * 1e-9
-    got_dt = np.diff([t for t, _ in arrivals])
-    # The first half second is the routes' start-up (a fresh publisher's first messages arrive
-    # 5–9 ms late, once): the pacing is judged on the rest.
-    err_ms = np.abs(got_dt - rec_dt)[25:] * 1e3
-    # The issue's target: p99 ≤ 2 ms. The paced replay runs under SCHED_FIFO where permitted
-    # (as here), over Zenoh's low-latency transport on both ends; runs measured p99 0.27–0.86 ms.
-    assert np.percentile(err_ms, 50) <= 0.5, np.percentile(err_ms, [50, 99, 100])
-    assert np.percentile(err_ms, 99) <= 2.0, np.percentile(err_ms, [50, 99, 100])
+    # A recorder that joins a running device starts with the device's history (about a second
+    # of batches, recovered at once): their recorded spacing is ~0, not a rate to reproduce. After
+    # it, the first half second is the routes' start-up (the first messages arrive 5–9 ms late,
+    # once): the pacing is judged on the rest.
+    first = int(np.argmax(rec_dt > 0.005)) + 25
+    assert n - first > 300, (first, n)
+    errors = []
+    for k in range(REPLAYS):
+        run = arrivals[k * n : (k + 1) * n]
+        assert [q for _, q in run] == [q for _, q in recorded], f"replay {k + 1}"
+        got_dt = np.diff([t for t, _ in run])
+        errors.append(np.abs(got_dt - rec_dt)[first:] * 1e3)
+    # The issue's target: p99 ≤ 2 ms, judged on the three replays pooled (~1400 intervals). Why
+    # three: on this VM the host takes a vCPU away for 2–4 ms about 0.4 times a second (cyclictest
+    # under SCHED_FIFO, 20 s: 7–9 wake-ups over 2 ms), whatever runs on it; each such stall that
+    # hits a message costs two intervals, so in one 10 s replay three of them — a bad ten seconds —
+    # exceed the 1 %. Pooled, the percentile is that of the replay, not of one unlucky stretch.
+    # The paced replay and its Zenoh threads run under SCHED_FIFO where permitted (as here), with
+    # the CPU wake-up latency request held, over Zenoh's low-latency transport on both ends.
+    # Measured alone: p99 0.16–0.41 ms per replay; after the rest of this file, 0.48–1.19 ms.
+    err_ms = np.concatenate(errors)
+    p50, p99, worst = np.percentile(err_ms, [50, 99, 100])
+    print(
+        f"replay timing error, {REPLAYS} replays of {n} batches pooled: p50 {p50:.3f} ms, "
+        f"p99 {p99:.3f} ms, max {worst:.3f} ms; p99 per replay "
+        + ", ".join(f"{np.percentile(e, 99):.3f}" for e in errors)
+    )
+    worst_k = [(k, int(i)) for k, e in enumerate(errors) for i in np.argsort(e)[-3:]]
+    why = (
+        f"p50 {p50:.3f} ms, p99 {p99:.3f} ms; judged from interval {first}; the largest errors "
+        "(replay/interval: recorded interval, error, in ms) "
+        + ", ".join(
+            f"{k + 1}/{i + first}: {rec_dt[i + first] * 1e3:.2f}, {errors[k][i]:.2f}"
+            for k, i in worst_k
+        )
+    )
+    assert p50 <= 0.5, why
+    assert p99 <= 2.0, why
+
+
+REPLAYS = 3
+"""How many times the replay-timing test replays its recording (the statistics are pooled)."""
 
 
 def test_operator_stop_and_resume_from_the_command_line(tmp_path: Path) -> None:

@@ -11,13 +11,17 @@ import math
 import os
 import shutil
 import subprocess
+import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from device.timing import (
+    CPU_LATENCY_QOS,
+    CpuLatencyRequest,
     CyclictestError,
     FakeClock,
     LoopTimer,
@@ -418,6 +422,29 @@ def test_run_cyclictest_real_run_parses() -> None:
     assert "-l" in r.command
 
 
+@pytest.mark.skipif(
+    shutil.which("cyclictest") is None, reason="cyclictest (rt-tests) not installed"
+)
+def test_run_cyclictest_takes_the_loop_s_policy() -> None:
+    # The baseline runs under the policy the loop it is compared with got: SCHED_FIFO 80 when
+    # asked (and permitted), SCHED_OTHER otherwise.
+    other = run_cyclictest(0.2)
+    assert other is not None
+    assert "-p" not in other.command
+    if set_realtime_permitted():
+        fifo = run_cyclictest(0.2, priority=80)
+        assert fifo is not None
+        assert fifo.command[fifo.command.index("-p") + 1] == "80"
+        assert fifo.samples == 100
+
+
+def set_realtime_permitted() -> bool:
+    try:
+        return os.sched_get_priority_max(os.SCHED_FIFO) >= 80 and os.geteuid() == 0
+    except (AttributeError, OSError):
+        return False
+
+
 def test_set_realtime_puts_the_calling_thread_under_sched_fifo_or_says_why_not() -> None:
     seen: list[object] = []
 
@@ -437,3 +464,38 @@ def test_set_realtime_puts_the_calling_thread_under_sched_fifo_or_says_why_not()
         assert "not permitted" in str(why_not) or "not available" in str(why_not)
         assert policy != os.SCHED_FIFO
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+def test_cpu_latency_request_writes_the_kernel_s_number_and_holds_it_open(tmp_path: Path) -> None:
+    target = tmp_path / "qos"
+    target.write_bytes(b"")
+    with CpuLatencyRequest(0, path=str(target)) as req:
+        assert req.held
+        assert req.why_not is None
+        # A native signed 32-bit count of microseconds, as /dev/cpu_dma_latency reads it.
+        assert target.read_bytes() == (0).to_bytes(4, sys.byteorder, signed=True)
+    assert not req.held
+    req.close()  # closing twice is harmless
+    with CpuLatencyRequest(250, path=str(target)):
+        assert target.read_bytes()[-4:] == (250).to_bytes(4, sys.byteorder, signed=True)
+
+
+def test_cpu_latency_request_says_why_not_instead_of_raising(tmp_path: Path) -> None:
+    missing = tmp_path / "no" / "such"
+    req = CpuLatencyRequest(0, path=str(missing))
+    assert not req.held
+    assert req.why_not is not None
+    assert str(missing) in req.why_not
+    req.close()
+    with pytest.raises(ValueError, match="max_us"):
+        CpuLatencyRequest(-1, path=str(missing))
+
+
+def test_cpu_latency_request_is_in_force_on_this_machine_while_held() -> None:
+    # Reading /dev/cpu_dma_latency gives the kernel's current (smallest) request.
+    if not os.access(CPU_LATENCY_QOS, os.W_OK):
+        pytest.skip(f"{CPU_LATENCY_QOS} is not writable here")
+    with CpuLatencyRequest(0) as req:
+        assert req.held
+        with open(CPU_LATENCY_QOS, "rb") as f:
+            assert int.from_bytes(f.read(4), sys.byteorder, signed=True) == 0
