@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import NoReturn
 
 import msgspec
 
@@ -153,6 +154,13 @@ def run_cmd(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
+
+    def refuse(why: str) -> NoReturn:  # before the loop starts: close what is open, then fail
+        for link in links:
+            link.close()
+        session.close()
+        raise NegdampError(why)
+
     # The loop runs on this thread; Zenoh's and the publishers' threads exist already and keep
     # the ordinary policy.
     realtime = "off"
@@ -161,10 +169,7 @@ def run_cmd(args: argparse.Namespace) -> int:
         if why_not is None:
             realtime = f"SCHED_FIFO {REALTIME_PRIORITY}"
         elif args.realtime == "on":
-            for link in links:
-                link.close()
-            session.close()
-            raise NegdampError(f"--realtime on: {why_not}")
+            refuse(f"--realtime on: {why_not}")
         else:
             realtime = f"off: {why_not}"
             print(
@@ -176,10 +181,7 @@ def run_cmd(args: argparse.Namespace) -> int:
         if qos.held:
             realtime += "; CPU wake-up latency held at 0 µs"
         elif args.cpu_latency == "on":
-            for link in links:
-                link.close()
-            session.close()
-            raise NegdampError(f"--cpu-latency on: {qos.why_not}")
+            refuse(f"--cpu-latency on: {qos.why_not}")
         else:
             realtime += f"; CPU wake-up latency not held: {qos.why_not}"
             print(f"negdamp device: warning: {qos.why_not}", file=sys.stderr)

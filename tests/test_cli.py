@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
 
+from device.timing import CPU_LATENCY_QOS
 from tests.conftest import negdamp
+from tests.system import free_port
 
 GOOD_SUBJECT = 'subject_id = "P1"\nheight_m = 1.70\nmass_kg = 62.0\n'
 
@@ -156,3 +159,22 @@ def test_sim_tune_eval_table_json_and_figure(tmp_path: Path) -> None:
 )
 def test_sim_tune_eval_bad_arguments(args: list[str], needle: str) -> None:
     _assert_clean_error(negdamp("sim", "tune-eval", *args), needle)
+
+
+def test_device_holds_the_cpu_latency_request_or_refuses_cleanly(tmp_path: Path) -> None:
+    # `--cpu-latency on`: the request is held for the run (and said so in the summary), or, where
+    # not permitted, the device refuses to start with a clear error. `off` never makes it.
+    summary = tmp_path / "s.json"
+    port = free_port()
+    args = ["device", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "0.5"]
+    proc = negdamp(*args, "--cpu-latency", "on", "--summary", str(summary), timeout=60)
+    if os.access(CPU_LATENCY_QOS, os.W_OK):
+        assert proc.returncode == 0, proc.stderr
+        assert "CPU wake-up latency held at 0 µs" in json.loads(summary.read_text())["realtime"]
+    else:
+        assert proc.returncode != 0
+        assert "--cpu-latency on: cannot request a CPU wake-up latency" in proc.stderr
+        assert "Traceback" not in proc.stderr
+    proc = negdamp(*args, "--cpu-latency", "off", "--summary", str(summary), timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "CPU wake-up latency" not in json.loads(summary.read_text())["realtime"]
