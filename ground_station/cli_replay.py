@@ -84,8 +84,9 @@ def run(args: argparse.Namespace) -> int:
     # started after it by the session below and inheriting the policy (a sample is only on time
     # once Zenoh's transmit thread has written it); the CPUs poll rather than halt while it runs,
     # as the device's do. Best effort: unprivileged, it runs as is.
-    qos = CpuLatencyRequest(0) if args.speed > 0 else None
+    qos = None
     if args.speed > 0:
+        qos = CpuLatencyRequest(0)
         set_realtime()
     session = open_session(zenoh_from_args(ZenohConfig(), args))
     try:

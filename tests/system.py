@@ -92,6 +92,32 @@ def processes() -> Iterator[list[Proc]]:
             p.stop()
 
 
+@contextlib.contextmanager
+def helper_process(module: str, args: list[str], log: Path) -> Iterator[subprocess.Popen[str]]:
+    """``python -m tests.<module> ARGS`` — a measuring helper of these tests (a stamping
+    receiver, an empty loop) — in a process of its own, its stderr to ``log``: yielded once it
+    has printed its "ready" line, killed on exit if it is still running."""
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", f"tests.{module}", *args],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+        )
+        try:
+            assert proc.stdout is not None
+            ready = proc.stdout.readline()
+            proc.stdout.close()
+            if not ready.startswith("ready"):
+                raise AssertionError(f"tests.{module} did not start: {log.read_text()}")
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(10)
+
+
 def wait_for(what: str, fn: Callable[[], T | None], timeout_s: float, poll_s: float = 0.02) -> T:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

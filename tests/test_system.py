@@ -5,8 +5,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,6 +21,7 @@ from tests.system import (
     Proc,
     endpoint,
     free_port,
+    helper_process,
     processes,
     wait_for,
     wait_listening,
@@ -463,6 +462,10 @@ def test_disk_full_stops_recording_with_a_clear_error_and_tuning_goes_on(tmp_pat
     assert dev["telemetry_samples"] - 2000 < d["samples_received"] <= dev["telemetry_samples"]
 
 
+REPLAYS = 3
+"""How many times the replay-timing test replays its recording (the statistics are pooled)."""
+
+
 def test_replay_to_zenoh_keeps_the_recorded_timing(tmp_path: Path) -> None:
     # Record a short live session first.
     port = free_port()
@@ -489,58 +492,30 @@ def test_replay_to_zenoh_keeps_the_recorded_timing(tmp_path: Path) -> None:
     port2 = free_port()
     lowlat = str(Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "lowlatency.json5")
     stamps = tmp_path / "arrivals.txt"
-    receiver_log = tmp_path / "receiver.log"
-    with (
-        receiver_log.open("w") as log,
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "tests.stamp_receiver",
-                "--listen",
+    receiver_args = ["--listen", endpoint(port2), "--key", "replayed/negdamp/exo1/telemetry",
+                     "--count", str(REPLAYS * len(recorded)), "--out", str(stamps),
+                     "--config-file", lowlat, "--timeout", "150"]  # fmt: skip
+    log = tmp_path / "receiver.log"
+    with helper_process("stamp_receiver", receiver_args, log) as receiver:
+        wait_listening(port2)
+        for _ in range(REPLAYS):
+            proc = negdamp(
+                "replay",
+                str(rec),
+                "--to",
+                "zenoh",
+                "--speed",
+                "1",
+                "--prefix",
+                "replayed",
+                "--connect",
                 endpoint(port2),
-                "--key",
-                "replayed/negdamp/exo1/telemetry",
-                "--count",
-                str(REPLAYS * len(recorded)),
-                "--out",
-                str(stamps),
-                "--config-file",
+                "--zenoh-config",
                 lowlat,
-                "--timeout",
-                "150",
-            ],
-            cwd=Path(__file__).resolve().parents[1],
-            stdout=subprocess.PIPE,
-            stderr=log,
-            text=True,
-        ) as receiver,
-    ):
-        try:
-            assert receiver.stdout is not None
-            assert receiver.stdout.readline().startswith("ready"), receiver_log.read_text()
-            wait_listening(port2)
-            for _ in range(REPLAYS):
-                proc = negdamp(
-                    "replay",
-                    str(rec),
-                    "--to",
-                    "zenoh",
-                    "--speed",
-                    "1",
-                    "--prefix",
-                    "replayed",
-                    "--connect",
-                    endpoint(port2),
-                    "--zenoh-config",
-                    lowlat,
-                    timeout=120,
-                )
-                assert proc.returncode == 0, proc.stderr
-            assert receiver.wait(30) == 0, receiver_log.read_text()
-        finally:
-            if receiver.poll() is None:
-                receiver.kill()
+                timeout=120,
+            )
+            assert proc.returncode == 0, proc.stderr
+        assert receiver.wait(30) == 0, log.read_text()
     lines = (ln.split() for ln in stamps.read_text().splitlines())
     arrivals = [(float(t), int(q)) for t, q in lines]
     n = len(recorded)
@@ -583,10 +558,6 @@ def test_replay_to_zenoh_keeps_the_recorded_timing(tmp_path: Path) -> None:
     )
     assert p50 <= 0.5, why
     assert p99 <= 2.0, why
-
-
-REPLAYS = 3
-"""How many times the replay-timing test replays its recording (the statistics are pooled)."""
 
 
 def test_operator_stop_and_resume_from_the_command_line(tmp_path: Path) -> None:

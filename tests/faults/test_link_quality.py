@@ -19,8 +19,6 @@ from __future__ import annotations
 import contextlib
 import json
 import socket
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -35,7 +33,16 @@ from shared import protocol
 from shared.config import DeviceConfig
 from shared.protocol import DeviceFlag
 from tests.faults.proxy import NO_SHM, TO_CLIENT, TO_TARGET, Impairment, Proxy
-from tests.system import Proc, endpoint, free_port, processes, wait_for, wait_listening, windows
+from tests.system import (
+    Proc,
+    endpoint,
+    free_port,
+    helper_process,
+    processes,
+    wait_for,
+    wait_listening,
+    windows,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -107,23 +114,6 @@ def _read(path: Path) -> Recording:
                     rec.fallback_samples += bool(flags & mask_fb)
                     rec.lost_samples += bool(flags & mask_lost)
     return rec
-
-
-def _start_floor(out: Path) -> subprocess.Popen[str]:
-    """The empty loop (tests/floor_loop.py) in a process of its own, once it runs."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tests.floor_loop", "--out", str(out), "--max-seconds", "240"],
-        cwd=Path(__file__).resolve().parents[2],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    assert proc.stdout is not None
-    if proc.stdout.readline().strip() != "ready":
-        proc.kill()
-        proc.wait(10)
-        raise AssertionError("the empty floor loop did not start")
-    proc.stdout.close()
-    return proc
 
 
 def _loop_while_linked(statuses: list[protocol.Status]) -> dict[str, float]:
@@ -248,9 +238,8 @@ def test_a_slow_lossy_link_loses_nothing_and_tuning_goes_on(tmp_path: Path, link
     proxy = Proxy(proxy_port, dev_port, seed=7)
     proxy.impair(link.delay_s, link.jitter_s, link.loss)
     t0 = time.monotonic()
-    floor: subprocess.Popen[str] | None = None
     try:
-        with processes() as procs:
+        with processes() as procs, contextlib.ExitStack() as stack:
             device = Proc(
                 ["device", "--listen", endpoint(dev_port), "--zenoh-config", str(zenoh_config),
                  "--duration", "120", "--summary", str(tmp_path / "device.json")],
@@ -258,7 +247,10 @@ def test_a_slow_lossy_link_loses_nothing_and_tuning_goes_on(tmp_path: Path, link
             )  # fmt: skip
             procs.append(device)
             wait_listening(dev_port)
-            floor = _start_floor(tmp_path / "floor.json")
+            floor_args = ["--out", str(tmp_path / "floor.json"), "--max-seconds", "240"]
+            floor = stack.enter_context(
+                helper_process("floor_loop", floor_args, tmp_path / "floor.log")
+            )
             ground = Proc(
                 ["ground", "--connect", endpoint(proxy_port), "--zenoh-config", str(zenoh_config),
                  "--out", str(tmp_path / "g"), "--study-dir", str(tmp_path / "s"), "--rerun", "off",
@@ -278,9 +270,6 @@ def test_a_slow_lossy_link_loses_nothing_and_tuning_goes_on(tmp_path: Path, link
             assert ground.stop() == 0, ground.output()
     finally:
         proxy.close()
-        if floor is not None and floor.poll() is None:
-            floor.kill()
-            floor.wait(10)
     wall_s = time.monotonic() - t0
     link_stats = proxy.stats()
     dev = json.loads((tmp_path / "device.json").read_text())
