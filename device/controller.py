@@ -203,6 +203,9 @@ _ANGLE_RANGE = int(Fault.ANGLE_RANGE)
 _VELOCITY_RANGE = int(Fault.VELOCITY_RANGE)
 _ENCODER_JUMP = int(Fault.ENCODER_JUMP)
 _isfinite = math.isfinite
+_new = tuple.__new__
+"""``_new(State, (…))`` builds a named tuple in C; ``State(…)`` runs a generated Python
+``__new__``, which costs more than the arithmetic of the law when the caches are cold."""
 
 
 def step(
@@ -212,59 +215,68 @@ def step(
 
     ``mode`` is a :class:`Mode`; ``dt`` is the time since the previous tick (slew limit). The filter
     is designed for the nominal rate: a late tick does not redesign it.
+
+    The inputs are unpacked into locals once, not read field by field: between two ticks 2 ms apart
+    the host evicts the interpreter's caches, and each named-tuple attribute read then costs a
+    lookup through the type; unpacking is one instruction (docs/benchmarks.md, per-tick work).
     """
-    # 1. Sanity of the encoder sample (DESIGN §7); any failure latches a fault.
-    ql, qr, vl, vr = m.q_left, m.q_right, m.dq_left, m.dq_right
-    fault = s.fault
-    if not m.encoder_ok:
+    ql, qr, vl, vr, encoder_ok, _, _ = m
+    zl1, zl2, zr1, zr2, stance_prev, ql_prev, qr_prev, tl_prev, tr_prev, fault = s
+    filt, beta_min, beta_max, lim, slew, db, lo, hi, vmax, jump, dt_nominal, dt_max = p
+
+    # 1. Sanity of the encoder sample (DESIGN §7); any failure latches a fault. Comparisons only
+    # on the usual path: NaN and ±inf fail the range checks too (the bounds are finite,
+    # ControllerConfig bounds them), and only then is it asked which check failed.
+    dl, dr = ql - ql_prev, qr - qr_prev
+    if not encoder_ok:
         fault |= _ENCODER
-    elif not (_isfinite(ql) and _isfinite(qr) and _isfinite(vl) and _isfinite(vr)):
-        fault |= _NONFINITE
-    else:
-        lo, hi, vmax = p.angle_min_rad, p.angle_max_rad, p.velocity_max_rad_s
-        if not (lo <= ql <= hi and lo <= qr <= hi):
-            fault |= _ANGLE_RANGE
-        if not (-vmax <= vl <= vmax and -vmax <= vr <= vmax):
-            fault |= _VELOCITY_RANGE
-        # NaN previous angles (first tick) compare False: no jump on the first sample.
-        jump = p.jump_max_rad
-        if abs(ql - s.q_prev_left) > jump or abs(qr - s.q_prev_right) > jump:
-            fault |= _ENCODER_JUMP
+    elif not (lo <= ql <= hi and lo <= qr <= hi and -vmax <= vl <= vmax and -vmax <= vr <= vmax):
+        if not (_isfinite(ql) and _isfinite(qr) and _isfinite(vl) and _isfinite(vr)):
+            fault |= _NONFINITE
+        else:
+            if not (lo <= ql <= hi and lo <= qr <= hi):
+                fault |= _ANGLE_RANGE
+            if not (-vmax <= vl <= vmax and -vmax <= vr <= vmax):
+                fault |= _VELOCITY_RANGE
+            if dl > jump or dl < -jump or dr > jump or dr < -jump:
+                fault |= _ENCODER_JUMP
+    # NaN previous angles (first tick) compare False: no jump on the first sample.
+    elif dl > jump or dl < -jump or dr > jump or dr < -jump:
+        fault |= _ENCODER_JUMP
     if fault:
         # Fault → zero torque at once, no slew (DESIGN §7). Keep the last sane angles for the jump
         # check and freeze the filters so a NaN never enters their state.
-        keep_l = ql if _isfinite(ql) else s.q_prev_left
-        keep_r = qr if _isfinite(qr) else s.q_prev_right
+        keep_l = ql if _isfinite(ql) else ql_prev
+        keep_r = qr if _isfinite(qr) else qr_prev
         st = s._replace(
             q_prev_left=keep_l, q_prev_right=keep_r, tau_left=0.0, tau_right=0.0, fault=fault
         )
-        return st, Output(0.0, 0.0, 0.0, 0.0, s.stance, 0.0, _FAULTED, fault)
+        return st, Output(0.0, 0.0, 0.0, 0.0, stance_prev, 0.0, _FAULTED, fault)
 
     # 2. 4 Hz Butterworth on each velocity (§II-A), direct form II transposed.
-    c = p.filt
-    fl = c.b0 * vl + s.zl1
-    zl1 = c.b1 * vl - c.a1 * fl + s.zl2
-    zl2 = c.b2 * vl - c.a2 * fl
-    fr = c.b0 * vr + s.zr1
-    zr1 = c.b1 * vr - c.a1 * fr + s.zr2
-    zr2 = c.b2 * vr - c.a2 * fr
+    b0, b1, b2, a1, a2 = filt
+    fl = b0 * vl + zl1
+    zl1 = b1 * vl - a1 * fl + zl2
+    zl2 = b2 * vl - a2 * fl
+    fr = b0 * vr + zr1
+    zr1 = b1 * vr - a1 * fr + zr2
+    zr2 = b2 * vr - a2 * fr
 
     # 3. Stance (q1) = the leg extending while the other flexes; otherwise hold (§II-A).
-    db = p.deadband_rad_s
-    stance = s.stance
+    stance = stance_prev
     if fl < -db and fr > db:
         stance = LEFT
     elif fr < -db and fl > db:
         stance = RIGHT
-    flags = _SWAP if stance != s.stance else 0
+    flags = _SWAP if stance != stance_prev else 0
 
     if mode == _ASSIST:
         b = beta
-        if not b >= p.beta_min:  # also catches NaN β: it falls to the lower bound
-            b = p.beta_min
+        if not b >= beta_min:  # also catches NaN β: it falls to the lower bound
+            b = beta_min
             flags |= _BETA_CLAMPED
-        elif b > p.beta_max:
-            b = p.beta_max
+        elif b > beta_max:
+            b = beta_max
             flags |= _BETA_CLAMPED
     else:
         b = 0.0
@@ -278,25 +290,26 @@ def step(
         tl = b * fl
 
     # 5. Saturation, then the slew limit.
-    lim = p.torque_limit_nm
     if tl > lim or tl < -lim or tr > lim or tr < -lim:
         tl = min(max(tl, -lim), lim)
         tr = min(max(tr, -lim), lim)
         flags |= _SATURATED
     # A corrupt dt (NaN, ≤ 0, e.g. from replayed timestamps) slews at the nominal rate; a long one
     # no further than two nominal ticks.
-    if not 0.0 < dt <= p.dt_max:
-        dt = p.dt_max if dt > p.dt_max else p.dt_nominal
-    dmax = p.slew_nm_per_s * dt
-    dl = tl - s.tau_left
-    dr = tr - s.tau_right
-    if dl > dmax or dl < -dmax or dr > dmax or dr < -dmax:
-        tl = s.tau_left + min(max(dl, -dmax), dmax)
-        tr = s.tau_right + min(max(dr, -dmax), dmax)
+    if not 0.0 < dt <= dt_max:
+        dt = dt_max if dt > dt_max else dt_nominal
+    dmax = slew * dt
+    du_l = tl - tl_prev
+    du_r = tr - tr_prev
+    if du_l > dmax or du_l < -dmax or du_r > dmax or du_r < -dmax:
+        tl = tl_prev + min(max(du_l, -dmax), dmax)
+        tr = tr_prev + min(max(du_r, -dmax), dmax)
         flags |= _SLEW_LIMITED
 
-    st = State(zl1, zl2, zr1, zr2, stance, ql, qr, tl, tr, 0)
-    return st, Output(tl, tr, fl, fr, stance, b, flags, 0)
+    return (
+        _new(State, (zl1, zl2, zr1, zr2, stance, ql, qr, tl, tr, 0)),
+        _new(Output, (tl, tr, fl, fr, stance, b, flags, 0)),
+    )
 
 
 def clear_fault(s: State) -> State:

@@ -15,7 +15,7 @@ import contextlib
 import logging
 import queue
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import msgspec
@@ -31,7 +31,6 @@ COMMAND_QUEUE = 1024
 
 Command = tuple[str, bytes]
 """(``"beta"`` | ``"mode"``, raw payload)."""
-_NONE: tuple[Command, ...] = ()
 
 
 HISTORY_BATCHES = 1000
@@ -69,13 +68,17 @@ class ZenohLink:
     ) -> None:
         self.session = session
         self.device_id = device_id
-        self._commands: collections.deque[Command] = collections.deque()
+        self.commands: collections.deque[Command] = collections.deque()
+        """Raw commands from the subscribers' callbacks, oldest first, drained by the loop."""
         self.overflow = 0
         """Commands dropped because the command queue was full."""
         self.too_large = 0
         """Commands dropped in the callback because their payload was too large to copy."""
         self._stations: set[str] = set()
-        self._station_seen = False
+        self.station_alive: bool | None = None
+        """True while a ground station's liveliness token is alive; False once every one seen has
+        gone; None before any was seen. A plain attribute, set by the liveliness callback: the loop
+        reads it every tick."""
         self._out: queue.Queue[tuple[str, Any] | None] = queue.Queue(maxsize=queue_size)
         self.sent = {"telemetry": 0, "status": 0, "events": 0}
         self.dropped = 0
@@ -115,10 +118,10 @@ class ZenohLink:
         if len(sample.payload) > protocol.MAX_COMMAND_BYTES:
             self.too_large += 1
             return
-        if len(self._commands) >= COMMAND_QUEUE:
+        if len(self.commands) >= COMMAND_QUEUE:
             self.overflow += 1
             return
-        self._commands.append((kind, sample.payload.to_bytes()))
+        self.commands.append((kind, sample.payload.to_bytes()))
 
     def _on_beta(self, sample: zenoh.Sample) -> None:
         self._enqueue("beta", sample)
@@ -130,31 +133,17 @@ class ZenohLink:
         key = str(sample.key_expr)
         if sample.kind == zenoh.SampleKind.PUT:
             self._stations.add(key)
-            self._station_seen = True
         else:
             self._stations.discard(key)
+        if self._stations:
+            self.station_alive = True
+        elif self.station_alive is not None:  # every station seen has gone
+            self.station_alive = False
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, self._config_reply())
 
     # --- what the loop calls -------------------------------------------------------------------
-
-    def poll_commands(self, limit: int) -> Sequence[Command]:
-        """Up to ``limit`` raw commands, oldest first (bounded work per tick)."""
-        if not self._commands:
-            return _NONE
-        out: list[Command] = []
-        pop = self._commands.popleft
-        while self._commands and len(out) < limit:
-            out.append(pop())
-        return out
-
-    @property
-    def station_alive(self) -> bool | None:
-        """True if a ground station's token is alive; None before any was ever seen."""
-        if self._stations:
-            return True
-        return False if self._station_seen else None
 
     def send(self, kind: str, msg: msgspec.Struct) -> bool:
         """Hand a message to the publisher thread; False (and counted) if its queue is full."""

@@ -7,6 +7,13 @@ Per tick, in this order, with bounded work and no waiting on anything but the lo
 toward it; 5. the control law (:func:`device.controller.step`); 6. write the torques;
 7. append the sample to the telemetry batch, hand full batches and periodic status to the link.
 
+The tick is written for a cold CPU: between two ticks 2 ms apart the host evicts the caches, and
+then every Python call and every attribute looked up through a type costs far more than the
+arithmetic (docs/benchmarks.md, per-tick work). So the steady tick makes few calls: the watchdog and
+β target have a fast path for the usual case (link fine, no fallback) that falls back to
+:meth:`DeviceCore.link_ok` and :meth:`DeviceCore.beta_target`, which define them; the simulator's
+ground truth is gathered per batch, not per tick.
+
 States: IDLE (transparent), ASSISTING, STOPPING (torque slews to zero, then IDLE), FAULT (zero
 torque until ``clear_fault``). The stop command always works: it is honoured in every state.
 
@@ -19,6 +26,7 @@ arrived for ``command_timeout_s``. Then ``hold_then_min`` keeps the last β for
 
 from __future__ import annotations
 
+import collections
 import gc
 import math
 import resource
@@ -28,7 +36,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from device.backends.base import Backend, GroundTruth
+from device.backends.base import Backend
 from device.controller import Measurement, Output, Params, State, clear_fault, step
 from device.controller import Mode as LawMode
 from device.timing import Clock, LoopTimer
@@ -51,10 +59,12 @@ class Link(Protocol):
     overflow: int
     too_large: int
     dropped: int
+    commands: collections.deque[tuple[str, bytes]]
+    """Raw ``(kind, payload)`` commands appended by the network's threads, oldest first; the loop
+    takes at most ``COMMANDS_PER_TICK`` a tick (a deque's append and popleft are atomic)."""
+    station_alive: bool | None
+    """True while a ground station's liveliness token is alive; None before any was seen."""
 
-    def poll_commands(self, limit: int) -> Sequence[tuple[str, bytes]]: ...
-    @property
-    def station_alive(self) -> bool | None: ...
     def send(
         self, kind: str, msg: protocol.TelemetryBatch | protocol.Status | protocol.Event
     ) -> bool: ...
@@ -71,16 +81,10 @@ class Counters:
         self.rejected[reason.value] = self.rejected.get(reason.value, 0) + 1
 
 
-class _Batch:
-    """The telemetry batch being filled: one small tuple per tick, transposed into columns when
-    the batch is handed over (cheaper per tick than appending to a dozen lists)."""
-
-    __slots__ = ("rows", "tick0", "truth")
-
-    def __init__(self, tick0: int, with_truth: bool) -> None:
-        self.tick0 = tick0
-        self.rows: list[tuple[float, Measurement, Output, int, int, int]] = []
-        self.truth: list[GroundTruth] | None = [] if with_truth else None
+Row = tuple[float, Measurement, Output, int, int, int]
+"""One tick of the telemetry batch being filled: (t, measurement, output, β command seq, flags,
+state). Transposed into columns when the batch is handed over (cheaper per tick than appending to
+a dozen lists)."""
 
 
 class DeviceCore:
@@ -107,7 +111,8 @@ class DeviceCore:
         self.tick = 0
         self.info = backend.metadata()
         self._with_truth = self.info.simulated
-        self._batch = _Batch(0, self._with_truth)
+        self._rows: list[Row] = []
+        self._tick0 = 0
         self._status_every = max(1, round(cfg.controller.loop_hz / cfg.status_hz))
         self._event_seq = 0
         self._status_seq = 0
@@ -116,6 +121,15 @@ class DeviceCore:
         self._state_code = int(self.state)
         self._beta_step = cfg.beta_slew_per_s * self.dt
         self._batch_size = cfg.telemetry_batch
+        self._commands = link.commands
+        self._timeout = cfg.command_timeout_s
+        self._beta_fixed = cfg.controller.beta_fixed
+        self._cmd_since = t0
+        """``last_cmd_t``, or the start before any command: the command timeout counts from it."""
+        self._assisting = False
+        self._watch_commands = False
+        self._fixed = False
+        self._refresh()
 
     # --- commands ---------------------------------------------------------------------------
 
@@ -139,7 +153,7 @@ class DeviceCore:
         self.cmd_key = (cmd.epoch, cmd.seq)
         self.cmd_seq = cmd.seq
         self.beta_cmd = cmd.beta
-        self.last_cmd_t = now
+        self.last_cmd_t = self._cmd_since = now
         self.link_lost_at = None
         self.counters.accepted += 1
 
@@ -165,7 +179,8 @@ class DeviceCore:
         elif self.state is DeviceState.IDLE:
             self._set_state(DeviceState.ASSISTING, now, f"{m} assistance")
         if m is Mode.ADAPTIVE:
-            self.last_cmd_t = now  # the command timeout counts from here
+            self.last_cmd_t = self._cmd_since = now  # the command timeout counts from here
+        self._refresh()
 
     def stop(self, now: float, why: str) -> None:
         """Stop assisting: always honoured; a fault stays a fault (already zero torque)."""
@@ -178,6 +193,7 @@ class DeviceCore:
             old = self.state
             self.state = new
             self._state_code = int(new)
+            self._refresh()
             level = "error" if new is DeviceState.FAULT else "info"
             self.event(level, "state", f"{old.name.lower()} → {new.name.lower()}: {why}", now)
 
@@ -195,6 +211,12 @@ class DeviceCore:
                 message=message[:2000],
             ),
         )
+
+    def _refresh(self) -> None:
+        """The state and mode as the tick's fast path reads them (after every change of either)."""
+        self._assisting = self.state is DeviceState.ASSISTING
+        self._watch_commands = self._assisting and self.mode is Mode.ADAPTIVE
+        self._fixed = self.mode is Mode.FIXED
 
     # --- watchdog and β target -----------------------------------------------------------------
 
@@ -231,93 +253,101 @@ class DeviceCore:
 
     def step(self, now: float) -> None:
         m = self.backend.read()
-        for kind, payload in self.link.poll_commands(COMMANDS_PER_TICK):
-            if kind == "beta":
-                self._accept_beta(payload, now)
+        cmds = self._commands
+        if cmds:
+            for _ in range(min(len(cmds), COMMANDS_PER_TICK)):
+                kind, payload = cmds.popleft()
+                if kind == "beta":
+                    self._accept_beta(payload, now)
+                else:
+                    self._accept_mode(payload, now)
+        # Watchdog and β target. The fast path is the usual case of link_ok() and beta_target():
+        # no fallback running, a station not known to be gone, a β command recent enough if one
+        # is awaited. Anything else takes those two methods, which define the behaviour.
+        if (
+            self.link_lost_at is None
+            and self.link.station_alive is not False
+            and (not self._watch_commands or now - self._cmd_since <= self._timeout)
+        ):
+            dflags = 0
+            if not self._assisting:
+                target = 0.0
+            elif self._fixed:
+                target = self._beta_fixed
             else:
-                self._accept_mode(payload, now)
-        ok = self.link_ok(now)
-        target, dflags = self.beta_target(now, ok)
-        if self.link_lost_at is not None and ok:
-            self.link_lost_at = None
-            self.event("info", "link_restored", "link watchdog satisfied again", now)
+                target = self.beta_cmd
+        else:
+            ok = self.link_ok(now)
+            target, dflags = self.beta_target(now, ok)
+            if self.link_lost_at is not None and ok:
+                self.link_lost_at = None
+                self.event("info", "link_restored", "link watchdog satisfied again", now)
         # Slew the applied β toward its target (DeviceConfig.beta_slew_per_s).
-        dmax = self._beta_step
         b = self.beta_applied
         if b != target:
+            dmax = self._beta_step
             b = target if abs(target - b) <= dmax else b + math.copysign(dmax, target - b)
             dflags |= _BETA_RAMP
-        self.beta_applied = b
-        law_mode = _ASSIST if self.state is DeviceState.ASSISTING and b > 0.0 else _TRANSPARENT
+            self.beta_applied = b
+        law_mode = _ASSIST if self._assisting and b > 0.0 else _TRANSPARENT
         self.law, out = step(self.params, self.law, m, b, self.dt, law_mode)
-        self.backend.write(out.tau_left, out.tau_right)
-        if out.fault and self.state is not DeviceState.FAULT:
-            self._set_state(DeviceState.FAULT, now, f"controller fault bits {out.fault}")
-        if self.state is DeviceState.STOPPING and self.stop_at is not None:
-            quiet = abs(out.tau_left) < 1e-6 and abs(out.tau_right) < 1e-6
+        tau_left, tau_right, _, _, _, _, flags, fault = out
+        self.backend.write(tau_left, tau_right)
+        if fault and self.state is not DeviceState.FAULT:
+            self._set_state(DeviceState.FAULT, now, f"controller fault bits {fault}")
+        if self.stop_at is not None and self.state is DeviceState.STOPPING:
+            quiet = abs(tau_left) < 1e-6 and abs(tau_right) < 1e-6
             if quiet or now - self.stop_at > self.cfg.stop_ramp_s:
                 self._set_state(DeviceState.IDLE, now, "stopped")
                 self.stop_at = None
-        self._record(now, m, out, dflags)
+        # Telemetry: one row per tick; full batches go to the link.
+        rows = self._rows
+        if not rows:
+            self._tick0 = self.tick
+        rows.append((now - self.t0, m, out, self.cmd_seq, flags | dflags, self._state_code))
         self.tick += 1
-
-    def _record(self, now: float, m: Measurement, out: Output, dflags: int) -> None:
-        b = self._batch
-        if not b.rows:
-            b.tick0 = self.tick
-        b.rows.append((now - self.t0, m, out, self.cmd_seq, out.flags | dflags, self._state_code))
-        if b.truth is not None:
-            g = self.backend.truth()
-            if g is not None:
-                b.truth.append(g)
-        if len(b.rows) >= self._batch_size:
+        if len(rows) >= self._batch_size:
             self.flush(now)
 
     def flush(self, now: float) -> None:
         """Hand the current batch to the link (dropped and counted if the link is backed up)."""
-        b = self._batch
-        rows = b.rows
-        self._batch = _Batch(0, self._with_truth)
+        rows = self._rows
         if not rows:
             return
+        self._rows = []
+        tick0 = self._tick0
         self._batch_seq += 1
         truth = None
-        if b.truth is not None and len(b.truth) == len(rows):
-            g = b.truth
-            truth = protocol.Truth(
-                terrain=[x.terrain for x in g],
-                phase_left=[x.phase_left for x in g],
-                phase_right=[x.phase_right for x in g],
-                heel_strike_left=[x.heel_strike_left for x in g],
-                heel_strike_right=[x.heel_strike_right for x in g],
-                human_power_left_w=[x.human_power_left_w for x in g],
-                human_power_right_w=[x.human_power_right_w for x in g],
-                metabolic_w=[x.metabolic_w for x in g],
-            )
-        ms = [r[1] for r in rows]
-        outs = [r[2] for r in rows]
+        if self._with_truth:
+            g = self.backend.truth_columns(tick0, len(rows))
+            if g is not None:
+                truth = protocol.Truth(**g._asdict())
+        # Rows to columns by transposing in C (zip), not by reading fields one by one.
+        t_s, ms, outs, cmd_seq, flags, state = zip(*rows, strict=True)
+        q_l, q_r, dq_l, dq_r, _, tau_a_l, tau_a_r = zip(*ms, strict=True)
+        tau_l, tau_r, dqf_l, dqf_r, stance, beta, _, fault = zip(*outs, strict=True)
         msg = protocol.TelemetryBatch(
             seq=self._batch_seq,
             t_mono_s=now,
             device_id=self.cfg.device_id,
-            tick0=b.tick0,
-            t_s=[r[0] for r in rows],
-            q_left=[m.q_left for m in ms],
-            q_right=[m.q_right for m in ms],
-            dq_raw_left=[m.dq_left for m in ms],
-            dq_raw_right=[m.dq_right for m in ms],
-            dq_filt_left=[o.dq_filt_left for o in outs],
-            dq_filt_right=[o.dq_filt_right for o in outs],
-            stance=[o.stance for o in outs],
-            tau_cmd_left=[o.tau_left for o in outs],
-            tau_cmd_right=[o.tau_right for o in outs],
-            tau_applied_left=[m.tau_applied_left for m in ms],
-            tau_applied_right=[m.tau_applied_right for m in ms],
-            beta=[o.beta for o in outs],
-            beta_cmd_seq=[r[3] for r in rows],
-            flags=[r[4] for r in rows],
-            fault=[o.fault for o in outs],
-            state=[r[5] for r in rows],
+            tick0=tick0,
+            t_s=list(t_s),
+            q_left=list(q_l),
+            q_right=list(q_r),
+            dq_raw_left=list(dq_l),
+            dq_raw_right=list(dq_r),
+            dq_filt_left=list(dqf_l),
+            dq_filt_right=list(dqf_r),
+            stance=list(stance),
+            tau_cmd_left=list(tau_l),
+            tau_cmd_right=list(tau_r),
+            tau_applied_left=list(tau_a_l),
+            tau_applied_right=list(tau_a_r),
+            beta=list(beta),
+            beta_cmd_seq=list(cmd_seq),
+            flags=list(flags),
+            fault=list(fault),
+            state=list(state),
             truth=truth,
         )
         if self.link.send("telemetry", msg):
@@ -417,6 +447,7 @@ def _loop(
     stop: Callable[[], bool],
 ) -> None:
     first = cores[0]
+    perf_counter = time.perf_counter
     cpu0, wall0 = cpu_seconds(), time.monotonic()
     cpu_pct = 0.0
     overruns = 0
@@ -429,10 +460,13 @@ def _loop(
             for c in cores:
                 c.event("warn", "overrun", f"tick {c.tick} woke {late * 1e3:.1f} ms late", t)
         for c in cores:
-            t0 = clock.now()
-            c.step(t0)
+            # The work is timed on the CPU's own clock, not the loop's (which may be a fake one):
+            # perf_counter is a C call, so only the tick itself is inside the measurement.
+            now = clock.now()
+            w0 = perf_counter()
+            c.step(now)
             work = c.work_us
-            work.append((clock.now() - t0) * 1e6)
+            work.append((perf_counter() - w0) * 1e6)
             if len(work) > 20000:
                 del work[:10000]
         if first.tick % status_every == 0:

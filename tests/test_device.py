@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import collections
+
 import msgspec
 import pytest
 
@@ -22,17 +24,9 @@ class InTestLink:
         self.overflow = 0
         self.too_large = 0
         self.dropped = 0
-        self.alive: bool | None = True
-        self.inbox: list[tuple[str, bytes]] = []
+        self.station_alive: bool | None = True
+        self.commands: collections.deque[tuple[str, bytes]] = collections.deque()
         self.sent: list[tuple[str, msgspec.Struct]] = []
-
-    def poll_commands(self, limit: int) -> list[tuple[str, bytes]]:
-        out, self.inbox = self.inbox[:limit], self.inbox[limit:]
-        return out
-
-    @property
-    def station_alive(self) -> bool | None:
-        return self.alive
 
     def send(self, kind: str, msg: msgspec.Struct) -> bool:
         self.sent.append((kind, msg))
@@ -66,7 +60,7 @@ def test_beta_command_is_applied_through_the_slew_and_acknowledged() -> None:
     core, link = make()
     run(core, 0.1)
     assert core.beta_applied == pytest.approx(DeviceConfig().beta_initial)
-    link.inbox.append(beta_cmd(1, 2.5))
+    link.commands.append(beta_cmd(1, 2.5))
     core.step(core.tick * DT)
     assert core.cmd_seq == 1
     # 100 /s: 0.75 of change takes 7.5 ms = 4 ticks after the first.
@@ -80,10 +74,10 @@ def test_beta_command_is_applied_through_the_slew_and_acknowledged() -> None:
 
 def test_fallback_holds_then_ramps_to_beta_min_when_the_station_dies() -> None:
     core, link = make(fallback="hold_then_min", fallback_hold_s=0.5)
-    link.inbox.append(beta_cmd(1, 2.2))
+    link.commands.append(beta_cmd(1, 2.2))
     run(core, 1.0)
     assert core.beta_applied == 2.2
-    link.alive = False  # the station's liveliness token went away
+    link.station_alive = False  # the station's liveliness token went away
     run(core, 0.4)
     assert core.beta_applied == 2.2  # holding
     run(core, 0.2)
@@ -95,8 +89,8 @@ def test_fallback_holds_then_ramps_to_beta_min_when_the_station_dies() -> None:
     assert flags[-1] & DeviceFlag.FALLBACK
     assert any(k == "events" and m.code == "link_lost" for k, m in link.sent)  # type: ignore[attr-defined]
     # A station comes back and commands again: the fallback ends.
-    link.alive = True
-    link.inbox.append(beta_cmd(2, 1.8, epoch=2))
+    link.station_alive = True
+    link.commands.append(beta_cmd(2, 1.8, epoch=2))
     run(core, 0.1)
     assert core.beta_applied == 1.8
     assert core.link_lost_at is None
@@ -104,9 +98,9 @@ def test_fallback_holds_then_ramps_to_beta_min_when_the_station_dies() -> None:
 
 def test_transparent_fallback_drops_assistance() -> None:
     core, link = make(fallback="transparent")
-    link.inbox.append(beta_cmd(1, 2.0))
+    link.commands.append(beta_cmd(1, 2.0))
     run(core, 2.0)
-    link.alive = False
+    link.station_alive = False
     run(core, 0.1)
     assert core.beta_applied == 0.0
     tel = [m for k, m in link.sent if k == "telemetry"]
@@ -115,7 +109,7 @@ def test_transparent_fallback_drops_assistance() -> None:
 
 def test_command_timeout_counts_as_a_lost_link_in_adaptive_mode() -> None:
     core, link = make(command_timeout_s=1.0, fallback_hold_s=0.0)
-    link.alive = None  # no station ever seen: only the command age can tell
+    link.station_alive = None  # no station ever seen: only the command age can tell
     run(core, 0.9)
     assert core.link_lost_at is None
     run(core, 0.2)
@@ -126,26 +120,26 @@ def test_command_timeout_counts_as_a_lost_link_in_adaptive_mode() -> None:
 def test_stop_always_works_and_fault_needs_clearing() -> None:
     core, link = make()
     run(core, 0.5)
-    link.inbox.append(mode_cmd(1, "stop"))
+    link.commands.append(mode_cmd(1, "stop"))
     run(core, 0.2)
     assert core.state is DeviceState.IDLE
-    link.inbox.append(mode_cmd(2, "adaptive"))
+    link.commands.append(mode_cmd(2, "adaptive"))
     run(core, 0.1)
     assert core.state is DeviceState.ASSISTING
     core.law = core.law._replace(fault=1)  # a latched controller fault
     run(core, 0.01)
     assert core.state is DeviceState.FAULT
-    link.inbox.append(mode_cmd(3, "stop"))
+    link.commands.append(mode_cmd(3, "stop"))
     run(core, 0.05)
     assert core.state is DeviceState.FAULT  # stop does not clear a fault: torque is already zero
-    link.inbox.append(mode_cmd(4, "clear_fault"))
+    link.commands.append(mode_cmd(4, "clear_fault"))
     run(core, 0.01)
     assert core.state is DeviceState.IDLE
 
 
 def test_fixed_mode_ignores_the_tuner() -> None:
     core, link = make(start_mode="fixed")
-    link.inbox.append(beta_cmd(1, 1.2))
+    link.commands.append(beta_cmd(1, 1.2))
     run(core, 0.2)
     assert core.beta_applied == DeviceConfig().controller.beta_fixed
     assert core.counters.rejected == {"not_accepted_in_state": 1}
@@ -153,9 +147,9 @@ def test_fixed_mode_ignores_the_tuner() -> None:
 
 def test_command_intake_is_bounded_per_tick() -> None:
     core, link = make()
-    link.inbox.extend(beta_cmd(i + 1, 1.5) for i in range(5 * COMMANDS_PER_TICK))
+    link.commands.extend(beta_cmd(i + 1, 1.5) for i in range(5 * COMMANDS_PER_TICK))
     core.step(0.0)
-    assert len(link.inbox) == 4 * COMMANDS_PER_TICK
+    assert len(link.commands) == 4 * COMMANDS_PER_TICK
     assert core.counters.accepted == COMMANDS_PER_TICK
 
 

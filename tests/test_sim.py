@@ -320,6 +320,31 @@ def test_sim_backend_contract() -> None:
     be.close()  # idempotent
 
 
+def test_truth_columns_are_each_tick_s_truth_across_chunks() -> None:
+    """The device gathers ground truth a telemetry batch at a time; each entry must be the tick's
+    own, as the whole-run truth log computes it, also for batches spanning the intent chunks."""
+    be = SimBackend(MEDIAN, LEVEL, seed=3, chunk_s=0.05, keep_truth=True)  # 25-tick chunks
+    for k in range(120):
+        be.write(0.5 * math.sin(k / 20.0), -0.3)
+    log = be.truth_log()
+    for first in (50, 60, 70, 90, 110):  # 70–79 spans the chunk boundary at tick 75
+        cols = be.truth_columns(first, 10)
+        assert cols is not None
+        ticks = slice(first, first + 10)
+        assert cols.terrain == log.terrain[ticks].tolist()
+        for leg, side in enumerate(("left", "right")):
+            assert getattr(cols, f"phase_{side}") == log.phase[ticks, leg].tolist()
+            assert getattr(cols, f"heel_strike_{side}") == log.heel_strike[ticks, leg].tolist()
+            power = getattr(cols, f"human_power_{side}_w")
+            assert power == log.human_power_w[ticks, leg].tolist()
+        assert cols.metabolic_w == log.metabolic_w[ticks].tolist()
+    last = be.truth()
+    assert last is not None
+    assert last.metabolic_w == log.metabolic_w[-1]
+    assert be.truth_columns(0, 10) is None  # older than the chunks kept
+    assert be.truth_columns(115, 10) is None  # not all written yet
+
+
 def test_truth_log_requires_keep_truth() -> None:
     be = SimBackend(MEDIAN, LEVEL, seed=3)
     be.write(0.0, 0.0)

@@ -35,6 +35,19 @@ class GroundTruth(NamedTuple):
     metabolic_w: float
 
 
+class TruthColumns(NamedTuple):
+    """:class:`GroundTruth` of consecutive ticks, one list per field (a telemetry batch's)."""
+
+    terrain: list[int]
+    phase_left: list[float]
+    phase_right: list[float]
+    heel_strike_left: list[bool]
+    heel_strike_right: list[bool]
+    human_power_left_w: list[float]
+    human_power_right_w: list[float]
+    metabolic_w: list[float]
+
+
 class Backend(ABC):
     """Encoders in, torque out, one tick at a time.
 
@@ -65,4 +78,10 @@ class Backend(ABC):
 
     def truth(self) -> GroundTruth | None:
         """Ground truth for the latest tick; ``None`` for real hardware."""
+        return None
+
+    def truth_columns(self, first: int, count: int) -> TruthColumns | None:
+        """Ground truth of ticks ``first`` … ``first + count − 1``, where tick j is the one the
+        j-th :meth:`write` (from 0) advanced; ``None`` for real hardware, or when those ticks are
+        no longer (or not yet) held. The device asks once per telemetry batch, not per tick."""
         return None

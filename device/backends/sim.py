@@ -12,19 +12,28 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from device.backends.base import Backend, BackendInfo, GroundTruth
+from device.backends.base import Backend, BackendInfo, GroundTruth, TruthColumns
 from device.controller import Measurement
 from device.sim.energetics import (
     REST_W_PER_KG,
     gait_cost_w,
     hip_muscle_cost_w,
-    metabolic_rate_w,
 )
 from device.sim.gait import IntentGenerator
-from device.sim.plant import LOG_DQ, LOG_Q, LOG_TAU_H, LOG_TM, Plant, PlantParams
+from device.sim.plant import (
+    LOG_DQ,
+    LOG_HIP_W,
+    LOG_POWER,
+    LOG_Q,
+    LOG_TAU_H,
+    LOG_TM,
+    Plant,
+    PlantParams,
+)
 from shared.config import CourseConfig, MotorConfig, SubjectConfig
 
 F64 = NDArray[np.float64]
+_new = tuple.__new__
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,6 +87,9 @@ class SimBackend(Backend):
             height_m=subject.height_m,
         )
         self._keep = keep_truth
+        self._carried_kg = (
+            self.motor.exo_mass_kg - 2.0 * self.motor.thigh_cuff_mass_kg if worn else 0.0
+        )
         self._plant = Plant(
             self._params,
             self._intent,
@@ -86,18 +98,20 @@ class SimBackend(Backend):
             record=keep_truth,
             jit=jit,
             prefetch=prefetch,
+            gait_cost=self._gait_cost_w,
         )
-        self._truth_chunk: tuple[list[Any], ...] | None = None
-        self._gait_w: list[float] = []
-        self._carried_kg = (
-            self.motor.exo_mass_kg - 2.0 * self.motor.thigh_cuff_mass_kg if worn else 0.0
-        )
+        if worn:
+            # The write is then the plant's own advance: one Python call fewer in every tick,
+            # which a cold CPU charges microseconds for (docs/benchmarks.md, per-tick work).
+            self.write = self._plant.advance  # type: ignore[method-assign]
 
     def read(self) -> Measurement:
-        sample = self._plant.sample
-        return Measurement(sample[0], sample[1], sample[2], sample[3], True, sample[4], sample[5])
+        # The plant's sample is in Measurement's order; tuple.__new__ makes the named tuple in C,
+        # without the generated Python __new__.
+        return _new(Measurement, self._plant.sample)
 
     def write(self, tau_left_nm: float, tau_right_nm: float) -> None:
+        """Advance the simulation one tick with these motor torques (ignored when not worn)."""
         if self.worn:
             self._plant.advance(tau_left_nm, tau_right_nm)
         else:
@@ -136,30 +150,51 @@ class SimBackend(Backend):
         pl = self._plant
         if pl.k == 0:
             return None
-        i = pl.index - 1
-        lists = pl.truth_lists
-        if lists is not self._truth_chunk:
-            # Once per chunk: the part of the metabolic proxy that depends on terrain and speed
-            # alone (what :func:`metabolic_rate_w` adds to the hips' cost), as a list.
-            self._truth_chunk = lists
-            terrain_c, speed_c = lists[0], lists[5]
-            m = self.subject.mass_kg
-            self._gait_w = [
-                metabolic_rate_w(c, v, m, self._carried_kg, 0.0)
-                for c, v in zip(terrain_c, speed_c, strict=True)
-            ]
-        terrain, ph_l, ph_r, hs_l, hs_r, _ = lists
-        _, _, _, _, _, _, th_l, th_r, dq_l, dq_r, hip = pl.sample
+        c = self.truth_columns(pl.k - 1, 1)
+        if c is None:
+            return None
         return GroundTruth(
-            terrain[i],
-            ph_l[i],
-            ph_r[i],
-            hs_l[i],
-            hs_r[i],
-            th_l * dq_l,
-            th_r * dq_r,
-            self._gait_w[i] + hip,
+            c.terrain[0],
+            c.phase_left[0],
+            c.phase_right[0],
+            c.heel_strike_left[0],
+            c.heel_strike_right[0],
+            c.human_power_left_w[0],
+            c.human_power_right_w[0],
+            c.metabolic_w[0],
         )
+
+    def _gait_cost_w(self, codes: NDArray[np.int8], speed: F64) -> F64:
+        """The metabolic proxy apart from the hips (W per tick): rest plus terrain and speed."""
+        m = self.subject.mass_kg
+        return REST_W_PER_KG * m + gait_cost_w(codes, speed, m, self._carried_kg)
+
+    def truth_columns(self, first: int, count: int) -> TruthColumns | None:
+        """Ground truth of ticks ``first`` … ``first + count − 1`` from the plant's logs of its
+        latest chunks (:data:`device.sim.plant.RECENT_CHUNKS`): what the kernel computed each
+        tick (human power τ_h·q̇ and muscle cost per hip) and the chunk's intent (terrain, phase,
+        heel strikes, the rest of the metabolic proxy). Lists and two slices, no per-tick work."""
+        end = min(first + count, self._plant.k)
+        out = TruthColumns([], [], [], [], [], [], [], [])
+        for k0, log, lists in self._plant.recent:
+            lo, hi = max(first, k0), min(end, k0 + len(lists[0]))
+            if lo >= hi:
+                continue
+            a, b = lo - k0, hi - k0
+            terrain, ph_l, ph_r, hs_l, hs_r, _, gait = lists
+            out.terrain.extend(terrain[a:b])
+            out.phase_left.extend(ph_l[a:b])
+            out.phase_right.extend(ph_r[a:b])
+            out.heel_strike_left.extend(hs_l[a:b])
+            out.heel_strike_right.extend(hs_r[a:b])
+            power_l, power_r = log[LOG_POWER, :, a:b].tolist()
+            out.human_power_left_w.extend(power_l)
+            out.human_power_right_w.extend(power_r)
+            hip_l, hip_r = log[LOG_HIP_W, :, a:b].tolist()
+            out.metabolic_w.extend(
+                g + h_l + h_r for g, h_l, h_r in zip(gait[a:b], hip_l, hip_r, strict=True)
+            )
+        return out if len(out.terrain) == count else None
 
     def truth_log(self) -> TruthLog:
         """All ground truth so far (requires ``keep_truth=True``), trimmed to the ticks advanced."""

@@ -35,9 +35,11 @@ differences, as the real device measures it.
 
 from __future__ import annotations
 
+import collections
 import math
 import queue
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -127,15 +129,26 @@ class PlantParams:
         )
 
 
-# Columns of the per-leg state array st[leg, :]: eight scalars, then the learned expectation of the
-# exoskeleton torque per phase bin, then the reflex delay line.
+# The kernel takes two arrays, because each array a compiled function is called with costs
+# microseconds to unbox when the CPU's caches are cold (docs/benchmarks.md, per-tick work):
+#
+# - the state st[row, :]: rows 0 and 1 are the legs (eight scalars, then the learned expectation of
+#   the exoskeleton torque per phase bin, then the reflex delay line); row PARAMS holds the
+#   parameter vector (P_* below) in its first entries;
+# - the chunk ch[tick, leg, column], tick-major so that one tick's numbers share a few cache lines:
+#   the intent and its coefficients (QD … STAND), then the ground-truth log the kernel writes
+#   (LOG0 + LOG_*).
 Q, DQ, TM, Q_ENC, DQ_ENC, ACT, TAU_H, DQ_TICK = range(8)
 ADAPT0 = 8
 REFLEX0 = ADAPT0 + ADAPT_BINS
-# Rows of the per-chunk intent array (chunk[row, leg, tick]).
+PARAMS = 2
 QD, DQD, FF, GRAV, LOAD, MID, INV_INERTIA, NOISE, BIN, STAND = range(10)
-# Rows of the per-chunk ground-truth log (log[row, leg, tick]).
-LOG_Q, LOG_DQ, LOG_TAU_H, LOG_TM = range(4)
+LOG0 = 10
+# Rows of the ground-truth log as consumers see it (log[row, leg, tick], a view of the chunk).
+LOG_Q, LOG_DQ, LOG_TAU_H, LOG_TM, LOG_POWER, LOG_HIP_W = range(6)
+CHUNK_COLUMNS = LOG0 + 6
+RECENT_CHUNKS = 3
+"""Chunks whose ground truth :attr:`Plant.recent` keeps (the current one and two before it)."""
 # Entries of the parameter vector.
 (
     P_PEAK,
@@ -160,49 +173,49 @@ LOG_Q, LOG_DQ, LOG_TAU_H, LOG_TM = range(4)
 
 @jit
 def _advance(
-    st: F64, ch: F64, log: F64, pv: F64, i: int, k: int, u_l: float, u_r: float
-) -> tuple[float, float, float, float, float, float, float, float, float, float, float]:
+    st: F64, ch: F64, i: int, k: int, u_l: float, u_r: float
+) -> tuple[float, float, float, float, bool, float, float]:
     """One tick of both legs (module docstring). Written once; compiled by numba if present."""
+    pv = st[PARAMS]
     dt = pv[P_DT]
     lim = pv[P_PEAK]
     slot = REFLEX0 + k % (st.shape[1] - REFLEX0)
-    hip = 0.0
     for leg in range(2):
         u = u_l if leg == 0 else u_r
         q = st[leg, Q]
         dq = st[leg, DQ]
         # Ground truth at this tick's time, aligned with the measurement read before it.
-        log[LOG_Q, leg, i] = q
-        log[LOG_DQ, leg, i] = dq
+        ch[i, leg, LOG0 + LOG_Q] = q
+        ch[i, leg, LOG0 + LOG_DQ] = dq
         st[leg, DQ_TICK] = dq
         # Actuator: saturation, current-loop lag, friction felt at the joint.
         u = min(max(u, -lim), lim)
         tm = st[leg, TM] + (u - st[leg, TM]) * pv[P_LAG]
         tau_exo = tm - pv[P_COUL] * math.tanh(dq / pv[P_FRIC_SMOOTH]) - pv[P_VISC] * dq
         # Human: learned feed-forward, activation-scaled impedance, delayed reflex, noise.
-        e = ch[QD, leg, i] - q
-        de = ch[DQD, leg, i] - dq
+        e = ch[i, leg, QD] - q
+        de = ch[i, leg, DQD] - dq
         delayed = st[leg, slot]  # written delay_ticks ticks ago
         st[leg, slot] = pv[P_KR] * e + pv[P_BR] * de
-        b = int(ch[BIN, leg, i])
-        tau_ff = ch[FF, leg, i] - pv[P_LAM] * st[leg, ADAPT0 + b]
+        b = int(ch[i, leg, BIN])
+        tau_ff = ch[i, leg, FF] - pv[P_LAM] * st[leg, ADAPT0 + b]
         act = st[leg, ACT] + (abs(tau_ff) - st[leg, ACT]) * pv[P_ACT_GAIN]
         imp = 0.5 + 0.5 * act / pv[P_ACT_REF]
-        tau_h = tau_ff + imp * (pv[P_KI] * e + pv[P_BI] * de + delayed) + ch[NOISE, leg, i]
+        tau_h = tau_ff + imp * (pv[P_KI] * e + pv[P_BI] * de + delayed) + ch[i, leg, NOISE]
         st[leg, ADAPT0 + b] += pv[P_RATE] * (tau_exo - st[leg, ADAPT0 + b])
         # Leg dynamics, semi-implicit Euler.
-        mid = ch[MID, leg, i]
+        mid = ch[i, leg, MID]
         # Both feet planted (standing): hip rotation must tilt pelvis and trunk, which the closed
         # chain through the ground resists.
-        stand = ch[STAND, leg, i]
-        tau_chain = -stand * (pv[P_STAND_K] * (q - ch[QD, leg, i]) + pv[P_STAND_B] * dq)
+        stand = ch[i, leg, STAND]
+        tau_chain = -stand * (pv[P_STAND_K] * (q - ch[i, leg, QD]) + pv[P_STAND_B] * dq)
         ddq = (
             tau_h
             + tau_exo
             + tau_chain
-            - ch[GRAV, leg, i] * math.sin(q)
-            + ch[LOAD, leg, i] * math.sin(q - mid)
-        ) * ch[INV_INERTIA, leg, i]
+            - ch[i, leg, GRAV] * math.sin(q)
+            + ch[i, leg, LOAD] * math.sin(q - mid)
+        ) * ch[i, leg, INV_INERTIA]
         dq += ddq * dt
         q += dq * dt
         q_enc = round(q * pv[P_CPR]) / pv[P_CPR]
@@ -213,23 +226,13 @@ def _advance(
         st[leg, Q_ENC] = q_enc
         st[leg, ACT] = act
         st[leg, TAU_H] = tau_h
-        hip += hip_cost_w(tau_h, st[leg, DQ_TICK])
-        log[LOG_TAU_H, leg, i] = tau_h
-        log[LOG_TM, leg, i] = tm
-    # Encoders and motor torques (what a read returns), then ground truth of this tick.
-    return (
-        st[0, Q_ENC],
-        st[1, Q_ENC],
-        st[0, DQ_ENC],
-        st[1, DQ_ENC],
-        st[0, TM],
-        st[1, TM],
-        st[0, TAU_H],
-        st[1, TAU_H],
-        st[0, DQ_TICK],
-        st[1, DQ_TICK],
-        hip,
-    )
+        ch[i, leg, LOG0 + LOG_TAU_H] = tau_h
+        ch[i, leg, LOG0 + LOG_POWER] = tau_h * st[leg, DQ_TICK]
+        ch[i, leg, LOG0 + LOG_HIP_W] = hip_cost_w(tau_h, st[leg, DQ_TICK])
+        ch[i, leg, LOG0 + LOG_TM] = tm
+    # What a read returns, in the order of device.controller.Measurement: encoder angles and
+    # velocities, encoder_ok, motor torques. The ground truth is in the chunk's log.
+    return (st[0, Q_ENC], st[1, Q_ENC], st[0, DQ_ENC], st[1, DQ_ENC], True, st[0, TM], st[1, TM])
 
 
 class Plant:
@@ -249,6 +252,7 @@ class Plant:
         record: bool = False,
         jit: bool = True,
         prefetch: bool = False,
+        gait_cost: Callable[[NDArray[np.int8], F64], F64] | None = None,
     ) -> None:
         self.p = p
         # ``jit=False`` runs the very same kernel interpreted (benchmark baseline, debugging).
@@ -256,10 +260,11 @@ class Plant:
         self.dt = intent.dt
         self._intent = intent
         self._chunk_ticks = chunk_ticks
+        self._gait_cost = gait_cost
         self._noise = OUNoise(np.random.default_rng(seed), tau_s=0.06, channels=2, rate_hz=50.0)
-        self._st = np.zeros((2, REFLEX0 + p.delay_ticks))
-        self._st[:, ACT] = p.act_ref_nm
-        self._pv = np.array(
+        self._st = np.zeros((PARAMS + 1, REFLEX0 + p.delay_ticks))
+        self._st[:PARAMS, ACT] = p.act_ref_nm
+        pv = np.array(
             [
                 p.peak_nm,
                 p.lag_gain,
@@ -280,6 +285,7 @@ class Plant:
                 STANDING_CHAIN_DAMPING_NMS_RAD_KG * p.mass_kg,
             ]
         )
+        self._st[PARAMS, : len(pv)] = pv
         self.k = 0
         self._i = 0
         self.record = record
@@ -289,7 +295,13 @@ class Plant:
         self._closed = False
         self._ready: queue.Queue[tuple[Intent, F64, tuple[list[Any], ...]]] | None = None
         self.truth_lists: tuple[list[Any], ...] = ()
-        """This chunk's terrain, phase (L, R), heel strikes (L, R) and speed, as lists."""
+        """This chunk's terrain, phase (L, R), heel strikes (L, R), speed and ``gait_cost`` (the
+        metabolic cost apart from the hips, W; zeros without one), as lists."""
+        self.recent: collections.deque[tuple[int, F64, tuple[list[Any], ...]]] = collections.deque(
+            maxlen=RECENT_CHUNKS
+        )
+        """(first tick, log, truth lists) of the latest chunks, oldest first: the ground truth of
+        recent ticks, read a telemetry batch at a time (:meth:`SimBackend.truth_columns`)."""
         self._refill()
         if prefetch:
             # Live runs: the next chunk is prepared in a background thread while this one is
@@ -301,15 +313,17 @@ class Plant:
             self._thread.start()
         self._warm_up()
         # Start on the intended trajectory with the motor at rest.
-        st = self._st
-        st[:, Q] = self._ch[QD, :, 0]
-        st[:, DQ] = self._ch[DQD, :, 0]
+        legs = self._st[:PARAMS]
+        legs[:, Q] = self._ch[0, :, QD]
+        legs[:, DQ] = self._ch[0, :, DQD]
         c = p.counts_per_rad
-        st[:, Q_ENC] = np.round(st[:, Q] * c) / c
+        legs[:, Q_ENC] = np.round(legs[:, Q] * c) / c
+        st = legs
         z = 0.0
-        self.sample = (float(st[0, Q_ENC]), float(st[1, Q_ENC]), z, z, z, z, z, z, z, z, z)
-        """After the last tick: encoder angles, encoder velocities, motor torques (a read), then
-        the human's torques, true velocities and hip muscle cost (ground truth)."""
+        self.sample = (float(st[0, Q_ENC]), float(st[1, Q_ENC]), z, z, True, z, z)
+        """After the last tick, what a read returns, in the order of
+        :class:`device.controller.Measurement`: encoder angles, encoder velocities, encoder_ok,
+        motor torques."""
 
     def _prepare(self) -> tuple[Intent, F64, tuple[list[Any], ...]]:
         """The next chunk of intent and its per-tick coefficients (pure numpy, no loop state)."""
@@ -321,18 +335,19 @@ class Plant:
         grav = (1.0 - sig) * p.gravity_moment
         # The inverted-pendulum load acts while walking; standing upright it vanishes.
         load = sig * it.walking[:, None] * p.stance_load_nm
-        ch = np.empty((10, 2, n))
-        ch[QD] = it.q.T
-        ch[DQD] = it.dq.T
-        ch[FF] = (inertia * it.ddq + grav * np.sin(it.q) - load * np.sin(it.q - it.q_mid)).T
-        ch[GRAV] = grav.T
-        ch[LOAD] = load.T
-        ch[MID] = it.q_mid.T
-        ch[INV_INERTIA] = (1.0 / inertia).T
-        ch[NOISE] = (self._noise.at(it.t_s) * p.noise_nm).T
-        ch[BIN] = np.clip(np.floor(it.phase * ADAPT_BINS), 0, ADAPT_BINS - 1).T
-        ch[STAND] = 1.0 - it.walking[None, :]
+        ch = np.zeros((n, 2, CHUNK_COLUMNS))
+        ch[:, :, QD] = it.q
+        ch[:, :, DQD] = it.dq
+        ch[:, :, FF] = inertia * it.ddq + grav * np.sin(it.q) - load * np.sin(it.q - it.q_mid)
+        ch[:, :, GRAV] = grav
+        ch[:, :, LOAD] = load
+        ch[:, :, MID] = it.q_mid
+        ch[:, :, INV_INERTIA] = 1.0 / inertia
+        ch[:, :, NOISE] = self._noise.at(it.t_s) * p.noise_nm
+        ch[:, :, BIN] = np.clip(np.floor(it.phase * ADAPT_BINS), 0, ADAPT_BINS - 1)
+        ch[:, :, STAND] = 1.0 - it.walking[:, None]
         # Ground truth as plain lists, so that reading one tick of it costs list lookups only.
+        gait = self._gait_cost(it.terrain, it.speed_m_s) if self._gait_cost else np.zeros(n)
         truth = (
             it.terrain.tolist(),
             it.phase[:, 0].tolist(),
@@ -340,6 +355,7 @@ class Plant:
             it.heel_strike[:, 0].tolist(),
             it.heel_strike[:, 1].tolist(),
             it.speed_m_s.tolist(),
+            gait.tolist(),
         )
         return it, ch, truth
 
@@ -363,7 +379,8 @@ class Plant:
         self.truth_lists = truth
         n = len(it.t_s)
         self._ch = ch
-        self._log = np.zeros((4, 2, n))
+        self._log = ch[:, :, LOG0:].transpose(2, 1, 0)  # (row, leg, tick), a view
+        self.recent.append((self.k, self._log, truth))
         self._i = 0
         self._n = n
         self.chunk = it
@@ -373,16 +390,7 @@ class Plant:
 
     def _warm_up(self) -> None:
         """Run the kernel once on scratch copies so compiling/loading it is not the first tick."""
-        self._kernel(
-            self._st.copy(),
-            self._ch[:, :, :1].copy(),
-            np.zeros((4, 2, 1)),
-            self._pv,
-            0,
-            0,
-            0.0,
-            0.0,
-        )
+        self._kernel(self._st.copy(), self._ch[:1].copy(), 0, 0, 0.0, 0.0)
 
     def close(self) -> None:
         """Stop the prefetch thread (if any)."""
@@ -393,13 +401,11 @@ class Plant:
         """Index within :attr:`chunk` of the next tick to advance."""
         return self._i
 
-    def advance(self, u_left: float, u_right: float) -> None:
+    def advance(self, tau_left_nm: float, tau_right_nm: float) -> None:
         """Apply the motor commands (N·m at the joint) for one tick."""
         if self._i >= self._n:
             self._refill()
-        self.sample = self._kernel(
-            self._st, self._ch, self._log, self._pv, self._i, self.k, u_left, u_right
-        )
+        self.sample = self._kernel(self._st, self._ch, self._i, self.k, tau_left_nm, tau_right_nm)
         self._i += 1
         self.k += 1
 
