@@ -220,8 +220,9 @@ def run_cmd(args: argparse.Namespace) -> int:
             "commands_accepted": core.counters.accepted,
             "commands_rejected": final.commands_rejected,
             "state": core.state.name.lower(),
-            "work_us_p50": final.loop.work_p50_us,
-            "work_us_p99": final.loop.work_p99_us,
+            # Over the whole run (the status messages report the latest 2000 ticks).
+            "work_us_p50": core.run_work_us(50),
+            "work_us_p99": core.run_work_us(99),
         }
         for core, link, final in zip(cores, links, finals, strict=True)
     ]

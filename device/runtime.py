@@ -36,6 +36,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import numpy as np
+
 from device.backends.base import Backend
 from device.controller import Measurement, Output, Params, State, clear_fault, step
 from device.controller import Mode as LawMode
@@ -51,6 +53,13 @@ _BETA_RAMP = int(DeviceFlag.BETA_RAMP)
 OVERRUN_EVENT_S = 0.005
 """A wake-up this late is reported as an event (the first ``MAX_OVERRUN_EVENTS`` of a run)."""
 MAX_OVERRUN_EVENTS = 50
+WORK_BIN_US = 0.1
+"""Resolution of the whole-run per-tick work histogram (:meth:`DeviceCore.run_work_us`)."""
+WORK_BINS = 20_000
+"""Bins of that histogram: 0–2 ms; longer ticks count in the last bin."""
+WORK_KEPT = 20_000
+"""Per-tick work samples kept as a list (the status reports the latest 2000); beyond this the
+oldest half is folded into the histogram."""
 
 
 class Link(Protocol):
@@ -118,6 +127,9 @@ class DeviceCore:
         self._status_seq = 0
         self._batch_seq = 0
         self.work_us: list[float] = []
+        """Per-tick work of the latest ticks (µs); :func:`run_loop` appends, :meth:`fold_work`
+        bounds it."""
+        self._work_hist = np.zeros(WORK_BINS, dtype=np.int64)
         self._state_code = int(self.state)
         self._beta_step = cfg.beta_slew_per_s * self.dt
         self._batch_size = cfg.telemetry_batch
@@ -353,6 +365,21 @@ class DeviceCore:
         if self.link.send("telemetry", msg):
             self.counters.batches += 1
 
+    def fold_work(self, keep: int = WORK_KEPT // 2) -> None:
+        """Move all but the latest ``keep`` work samples into the whole-run histogram."""
+        n = max(0, len(self.work_us) - keep)
+        self._work_hist += _work_histogram(self.work_us[:n])
+        del self.work_us[:n]
+
+    def run_work_us(self, q: float) -> float:
+        """The ``q``-th percentile (0–100) of the per-tick work over the whole run, µs (to
+        ``WORK_BIN_US``): the summary's figure, where the status gives the latest 2000 ticks."""
+        cum = np.cumsum(self._work_hist + _work_histogram(self.work_us))
+        if cum[-1] == 0:
+            return 0.0
+        i = int(np.searchsorted(cum, q / 100.0 * cum[-1]))
+        return (min(i, WORK_BINS - 1) + 0.5) * WORK_BIN_US
+
     def status(self, now: float, timer: LoopTimer, cpu_pct: float) -> protocol.Status:
         st = timer.stats()
         work = sorted(self.work_us[-2000:]) or [0.0]
@@ -398,6 +425,13 @@ class DeviceCore:
             fallback=self.cfg.fallback.value if self.link_lost_at is not None else None,
             fault=self.law.fault,
         )
+
+
+def _work_histogram(work_us: Sequence[float]) -> np.ndarray[tuple[int], np.dtype[np.int64]]:
+    bins = np.minimum(
+        (np.asarray(work_us, dtype=np.float64) / WORK_BIN_US).astype(np.int64), WORK_BINS - 1
+    )
+    return np.bincount(bins, minlength=WORK_BINS)
 
 
 def cpu_seconds() -> float:
@@ -467,8 +501,8 @@ def _loop(
             c.step(now)
             work = c.work_us
             work.append((perf_counter() - w0) * 1e6)
-            if len(work) > 20000:
-                del work[:10000]
+            if len(work) > WORK_KEPT:
+                c.fold_work()
         if first.tick % status_every == 0:
             cpu1, wall1 = cpu_seconds(), time.monotonic()
             if wall1 > wall0:

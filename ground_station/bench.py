@@ -8,6 +8,7 @@ produced them are kept in docs/benchmarks.md.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import math
 import os
@@ -43,6 +44,7 @@ from shared import protocol
 from shared.config import (
     ControllerConfig,
     CourseConfig,
+    DeviceConfig,
     Segment,
     Terrain,
     TunerConfig,
@@ -296,6 +298,39 @@ def _demo(
         )
 
 
+class _InMemoryLink:
+    """The loop's view of a network that is never there: no commands, a station always alive."""
+
+    overflow = too_large = dropped = 0
+    station_alive: bool | None = True
+
+    def __init__(self) -> None:
+        self.commands: collections.deque[tuple[str, bytes]] = collections.deque()
+
+    def send(self, kind: str, msg: object) -> bool:
+        return True
+
+
+def warm_tick_us(ticks: int = 5000) -> float:
+    """Median of ``DeviceCore.step`` run back to back (the demo's device: the simulated person
+    and motor, an in-memory link), µs: the tick's own cost with warm caches, the baseline of the
+    live per-tick work, where each tick follows 2 ms of whatever else the host ran."""
+    from device.backends import BACKENDS, BackendOptions  # noqa: PLC0415
+    from device.runtime import DeviceCore  # noqa: PLC0415
+
+    core = DeviceCore(
+        DeviceConfig(), BACKENDS["sim"](BackendOptions(loop_hz=500.0)), _InMemoryLink(), 0.0
+    )
+    clock = time.perf_counter
+    work = []
+    for k in range(ticks + 500):
+        t0 = clock()
+        core.step(k * 0.002)
+        work.append(clock() - t0)
+    core.backend.close()
+    return statistics.median(work[500:]) * 1e6
+
+
 def bench_system(repeats: int) -> list[BenchResult]:
     """The two-process demo over Zenoh, then a naive ``time.sleep`` loop and cyclictest for the
     same time, one after the other in this run: the device's timing next to the machine's floor.
@@ -303,6 +338,7 @@ def bench_system(repeats: int) -> list[BenchResult]:
     (:class:`CpuLatencyRequest`, when permitted), and cyclictest under the scheduling policy the
     device's loop got, so that all three measure the same machine."""
     s, _ = _demo(SYSTEM_SECONDS)
+    warm = warm_tick_us()
     fifo = str(s.get("device_scheduling") or "").startswith("SCHED_FIFO")
     with CpuLatencyRequest(0):
         naive = naive_sleep_loop(0.002, min(SYSTEM_SECONDS, 20.0), MonotonicClock())
@@ -352,14 +388,25 @@ def bench_system(repeats: int) -> list[BenchResult]:
             repeats=1,
         ),
         BenchResult(
-            name="per-tick work (demo, median)",
+            name="per-tick work (demo, median over the run)",
             value=s["work_us_p50"],
             unit="µs",
-            baseline="p99",
-            baseline_value=s["work_us_p99"],
-            ratio=None,
+            baseline="same tick back to back (warm caches)",
+            baseline_value=warm,
+            ratio=s["work_us_p50"] / warm,
             target="≤ 20 µs median",
             ok=s["work_us_p50"] <= 20.0,
+            repeats=1,
+        ),
+        BenchResult(
+            name="per-tick work (demo, p99 over the run)",
+            value=s["work_us_p99"],
+            unit="µs",
+            baseline="",
+            baseline_value=None,
+            ratio=None,
+            target="",
+            ok=None,
             repeats=1,
         ),
         BenchResult(

@@ -5,10 +5,11 @@ from __future__ import annotations
 import collections
 
 import msgspec
+import numpy as np
 import pytest
 
 from device.backends.sim import SimBackend
-from device.runtime import COMMANDS_PER_TICK, DeviceCore
+from device.runtime import COMMANDS_PER_TICK, WORK_BIN_US, WORK_KEPT, DeviceCore
 from device.timing import FakeClock, LoopTimer
 from shared import protocol
 from shared.config import DeviceConfig, SubjectConfig, default_course
@@ -155,3 +156,24 @@ def test_command_intake_is_bounded_per_tick() -> None:
 
 def _timer() -> LoopTimer:
     return LoopTimer(DT, clock=FakeClock())
+
+
+def test_the_summary_s_work_is_the_whole_run_s_not_the_latest_ticks() -> None:
+    """The status reports the latest 2000 ticks' work; the summary's percentiles span the run,
+    folded into a 0.1 µs histogram as the list is bounded."""
+    core, _ = make()
+    rng = np.random.default_rng(5)
+    early = rng.uniform(40.0, 60.0, 30_000).tolist()  # a slow start…
+    late = rng.uniform(5.0, 15.0, 15_000).tolist()  # …then fast ticks
+    for w in early + late:
+        core.work_us.append(w)
+        if len(core.work_us) > WORK_KEPT:
+            core.fold_work()
+    assert len(core.work_us) <= WORK_KEPT
+    every = np.array(early + late)
+    for q in (50, 99):
+        assert core.run_work_us(q) == pytest.approx(np.percentile(every, q), abs=WORK_BIN_US)
+    assert core.run_work_us(50) > 40.0  # two thirds of the run were slow
+    status = core.status(0.0, LoopTimer(DT, clock=FakeClock()), 0.0)
+    assert status.loop.work_p50_us < 15.0  # the latest ticks were fast
+    assert core.run_work_us(50) == core.run_work_us(50)  # reading it folds nothing away

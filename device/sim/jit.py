@@ -15,6 +15,7 @@ def _identity(fn: F) -> F:
 
 try:
     from numba import njit as _njit
+    from numba import typeof as _typeof
 
     # The GIL is kept: the kernel takes about a microsecond, and releasing it would let another
     # thread take the interpreter and make the control loop wait to get it back.
@@ -23,3 +24,15 @@ try:
 except ImportError:
     jit = _identity
     JIT = False
+
+
+def compiled(fn: F, *example_args: Any) -> F:
+    """``fn`` compiled for the types of ``example_args`` (compiled or loaded from the cache now,
+    by one call on them): its entry point, which skips the dispatcher's per-call type resolution —
+    about 4 µs of a 500 Hz tick when the CPU's caches are cold (docs/benchmarks.md, per-tick work).
+    Later calls must pass arguments of exactly these types. Without numba: ``fn`` itself."""
+    fn(*example_args)
+    if not JIT or not hasattr(fn, "get_overload"):
+        return fn
+    entry: F = fn.get_overload(tuple(_typeof(a) for a in example_args))  # type: ignore[no-untyped-call]
+    return entry

@@ -49,7 +49,7 @@ from numpy.typing import NDArray
 from device.sim.anthropometry import GRAVITY_M_S2, leg_params
 from device.sim.energetics import hip_cost_w
 from device.sim.gait import Intent, IntentGenerator, OUNoise
-from device.sim.jit import JIT, jit
+from device.sim.jit import JIT, compiled, jit
 from shared.config import MotorConfig, SubjectConfig
 
 F64 = NDArray[np.float64]
@@ -256,7 +256,6 @@ class Plant:
     ) -> None:
         self.p = p
         # ``jit=False`` runs the very same kernel interpreted (benchmark baseline, debugging).
-        self._kernel = _advance if jit or not JIT else getattr(_advance, "py_func", _advance)
         self.dt = intent.dt
         self._intent = intent
         self._chunk_ticks = chunk_ticks
@@ -311,7 +310,13 @@ class Plant:
                 target=self._prefetch_loop, name="negdamp-sim-intent", daemon=True
             )
             self._thread.start()
-        self._warm_up()
+        # The kernel, compiled (or loaded from numba's cache) now rather than in the first tick,
+        # on scratch copies of the very arrays it will get: the entry point for their types.
+        self._kernel = (
+            compiled(_advance, self._st.copy(), self._ch[:1].copy(), 0, 0, 0.0, 0.0)
+            if jit and JIT
+            else getattr(_advance, "py_func", _advance)
+        )
         # Start on the intended trajectory with the motor at rest.
         legs = self._st[:PARAMS]
         legs[:, Q] = self._ch[0, :, QD]
@@ -387,10 +392,6 @@ class Plant:
         if self.record:
             self.chunks.append(it)
             self.logs.append(self._log)
-
-    def _warm_up(self) -> None:
-        """Run the kernel once on scratch copies so compiling/loading it is not the first tick."""
-        self._kernel(self._st.copy(), self._ch[:1].copy(), 0, 0, 0.0, 0.0)
 
     def close(self) -> None:
         """Stop the prefetch thread (if any)."""
