@@ -31,6 +31,7 @@ from device.sim.runner import simulate
 from device.timing import (
     REALTIME_PRIORITY,
     CpuLatencyRequest,
+    CyclictestResult,
     MonotonicClock,
     naive_sleep_loop,
     run_cyclictest,
@@ -331,6 +332,24 @@ def warm_tick_us(ticks: int = 5000) -> float:
     return statistics.median(work[500:]) * 1e6
 
 
+def late_ratio(device_late_pct: float, cyc: CyclictestResult | None) -> tuple[float | None, str]:
+    """The device's late-tick fraction over cyclictest's, and a note for the baseline's label.
+
+    When cyclictest saw no late wake-up, 5× its fraction is 0: the ratio is then at least the
+    device's fraction over one wake-up in that run, and that lower bound is what is reported (so
+    a device with late ticks fails the ≤ 5× target there). None without cyclictest, or when
+    neither was late."""
+    if cyc is None:
+        return None, ""
+    cyc_late = 100.0 * cyc.late_fraction
+    if cyc_late > 0.0:
+        return device_late_pct / cyc_late, ""
+    if device_late_pct <= 0.0:
+        return None, ""
+    bound = device_late_pct / (100.0 / max(1, cyc.samples))
+    return bound, f", 0 of {cyc.samples} late: ratio ≥ {bound:.1f}"
+
+
 def bench_system(repeats: int) -> list[BenchResult]:
     """The two-process demo over Zenoh, then a naive ``time.sleep`` loop and cyclictest for the
     same time, one after the other in this run: the device's timing next to the machine's floor.
@@ -348,7 +367,7 @@ def bench_system(repeats: int) -> list[BenchResult]:
     dev_late = 100.0 * s["late_fraction"]
     naive_late = 100.0 * naive.late_fraction
     cyc_late = None if cyc is None else 100.0 * cyc.late_fraction
-    ratio = None if not cyc_late else dev_late / cyc_late
+    ratio, floor_note = late_ratio(dev_late, cyc)
     return [
         BenchResult(
             name="device loop rate (demo)",
@@ -366,7 +385,7 @@ def bench_system(repeats: int) -> list[BenchResult]:
             value=dev_late,
             unit="%",
             baseline=(
-                f"cyclictest{' SCHED_FIFO' if fifo else ''} (machine floor)"
+                f"cyclictest{' SCHED_FIFO' if fifo else ''} (machine floor{floor_note})"
                 if cyc
                 else "cyclictest not installed"
             ),

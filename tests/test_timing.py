@@ -31,6 +31,7 @@ from device.timing import (
     run_cyclictest,
     set_realtime,
 )
+from ground_station.bench import late_ratio
 
 PERIOD = 0.002
 T0 = 1000.0  # a fake clock starting where a real monotonic clock might be
@@ -372,6 +373,21 @@ def test_parse_cyclictest_histogram() -> None:
     np.testing.assert_array_equal(r.latencies_us(), [2, 2, 2, 3, 3, 3, 3, 3, 4, 6, 6])
     assert r.percentile_us(50) == 3.0
     assert r.percentile_us(99) == math.inf  # among the overflows
+
+
+def test_the_late_tick_ratio_is_a_lower_bound_when_cyclictest_saw_none() -> None:
+    """5× a floor of zero is zero: a device with late ticks beside a cyclictest run that had none
+    must not pass as 'no ratio'; the bench reports at least its fraction over one wake-up."""
+    some = parse_cyclictest(CANNED, late_threshold_us=4)  # 5 of 13 late
+    quiet = CANNED.replace("# Histogram Overflows: 00002", "# Histogram Overflows: 00000")
+    none = parse_cyclictest(quiet, late_threshold_us=1000)  # 0 of 11 late
+    assert none.late_fraction == 0.0
+    assert late_ratio(0.5, some)[0] == pytest.approx(0.5 / (100 * 5 / 13))
+    bound, note = late_ratio(0.5, none)
+    assert bound == pytest.approx(0.5 / (100 / 11))
+    assert "0 of 11 late" in note
+    assert late_ratio(0.0, none) == (None, "")  # neither late: nothing to compare
+    assert late_ratio(0.5, None) == (None, "")  # no cyclictest
 
 
 @pytest.mark.parametrize(
