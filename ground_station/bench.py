@@ -67,6 +67,29 @@ class BenchResult(msgspec.Struct, frozen=True, kw_only=True):
     repeats: int
 
 
+def figure(
+    name: str,
+    value: float,
+    unit: str,
+    *,
+    target: str = "",
+    ok: bool | None = None,
+    repeats: int = 1,
+) -> BenchResult:
+    """A result without a baseline beside it (a cost, a size, a latency)."""
+    return BenchResult(
+        name=name,
+        value=value,
+        unit=unit,
+        baseline="",
+        baseline_value=None,
+        ratio=None,
+        target=target,
+        ok=ok,
+        repeats=repeats,
+    )
+
+
 class BenchReport(msgspec.Struct, frozen=True, kw_only=True):
     machine: dict[str, str]
     results: list[BenchResult]
@@ -190,16 +213,11 @@ def bench_course(repeats: int) -> list[BenchResult]:
             ok=warm <= 0.3,
             repeats=repeats,
         ),
-        BenchResult(
-            name="90 s course, first run in a process",
-            value=cold,
-            unit="s",
-            baseline="",
-            baseline_value=None,
-            ratio=None,
+        figure(
+            "90 s course, first run in a process",
+            cold,
+            "s",
             target="(includes loading the compiled plant)",
-            ok=None,
-            repeats=1,
         ),
     ]
 
@@ -417,28 +435,8 @@ def bench_system(repeats: int) -> list[BenchResult]:
             ok=s["work_us_p50"] <= 20.0,
             repeats=1,
         ),
-        BenchResult(
-            name="per-tick work (demo, p99 over the run)",
-            value=s["work_us_p99"],
-            unit="µs",
-            baseline="",
-            baseline_value=None,
-            ratio=None,
-            target="",
-            ok=None,
-            repeats=1,
-        ),
-        BenchResult(
-            name="device CPU (demo)",
-            value=s["device_cpu_pct"],
-            unit="% of a core",
-            baseline="",
-            baseline_value=None,
-            ratio=None,
-            target="",
-            ok=None,
-            repeats=1,
-        ),
+        figure("per-tick work (demo, p99 over the run)", s["work_us_p99"], "µs"),
+        figure("device CPU (demo)", s["device_cpu_pct"], "% of a core"),
         BenchResult(
             name="telemetry latency p50 / p99",
             value=s["latency_ms_p50"],
@@ -650,38 +648,16 @@ def bench_recording(repeats: int) -> list[BenchResult]:
             ok=live <= 3.0,
             repeats=1,
         ),
-        BenchResult(
-            name="recorder CPU at 500 Hz (MCAP writing)",
-            value=cpu_pct,
-            unit="% of a core",
-            baseline="",
-            baseline_value=None,
-            ratio=None,
+        figure(
+            "recorder CPU at 500 Hz (MCAP writing)",
+            cpu_pct,
+            "% of a core",
             target="≤ 3 %",
             ok=cpu_pct <= 3.0,
-            repeats=1,
         ),
-        BenchResult(
-            name="recording size",
-            value=mb_min,
-            unit="MB/min",
-            baseline="",
-            baseline_value=None,
-            ratio=None,
-            target="(zstd, 16 KiB chunks)",
-            ok=None,
-            repeats=1,
-        ),
-        BenchResult(
-            name="10-min recording into analyze",
-            value=analyze_s,
-            unit="s",
-            baseline="",
-            baseline_value=None,
-            ratio=None,
-            target="≤ 5 s",
-            ok=analyze_s <= 5.0,
-            repeats=1,
+        figure("recording size", mb_min, "MB/min", target="(zstd, 16 KiB chunks)"),
+        figure(
+            "10-min recording into analyze", analyze_s, "s", target="≤ 5 s", ok=analyze_s <= 5.0
         ),
     ]
 
