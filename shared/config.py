@@ -222,6 +222,11 @@ class ZenohConfig(_Config, frozen=True):
     multicast_scouting: bool = False
     """Off by default: explicit endpoints open in ~1 ms instead of ~0.5 s, and nothing else on
     the network is discovered by accident."""
+    shared_memory: bool = False
+    """Zenoh's shared-memory transport between processes of one host. Off by default: telemetry
+    batches are ~7 KB at 50 a second, which loopback TCP copies in microseconds, and with it on
+    (zenoh 1.x) each process that had received through it left a segment in /dev/shm behind when
+    it exited — host memory lost with every run (docs/architecture.md)."""
     config_file: str | None = None
     """A full Zenoh JSON5 configuration (TLS, authentication, ACL), applied first."""
 

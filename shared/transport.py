@@ -16,7 +16,8 @@ from shared.errors import NegdampError
 
 
 def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
-    """A ``zenoh.Config``: the file (if any) first, then mode, endpoints and scouting on top."""
+    """A ``zenoh.Config``: the file (if any) first, then mode, endpoints, scouting and shared
+    memory on top."""
     if cfg.config_file:
         path = Path(cfg.config_file)
         if not path.is_file():
@@ -35,6 +36,7 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     if cfg.connect:
         zc.insert_json5("connect/endpoints", json.dumps(cfg.connect))
     zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    zc.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     return zc
 
 

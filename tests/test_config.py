@@ -17,12 +17,14 @@ from shared.config import (
     SubjectConfig,
     Terrain,
     TunerConfig,
+    ZenohConfig,
     convert,
     default_course,
     load_toml,
     to_toml_dict,
 )
 from shared.errors import ConfigError, NegdampError
+from shared.transport import zenoh_config
 
 SUBJECT_OK = 'subject_id = "S1"\nheight_m = 1.73\nmass_kg = 65.8\n'
 COURSE_HEAD = 'name = "test_course"\ntransition_s = 1.5\n'
@@ -274,3 +276,14 @@ def test_default_course() -> None:
     level_speeds = {s.speed_m_s for s in c.segments if s.terrain is Terrain.LEVEL}
     assert len(level_speeds) >= 2  # variations in walking speed
     assert all(s.duration_s >= c.transition_s for s in c.segments)
+
+
+def test_zenoh_shared_memory_is_off_unless_asked(tmp_path: Path) -> None:
+    """Off by default, also over a Zenoh file that turns it on (it left /dev/shm segments behind
+    exiting processes); a configuration that asks for it gets it."""
+    on = tmp_path / "zenoh.json5"
+    on.write_text("{ transport: { shared_memory: { enabled: true } } }\n")
+    for cfg in (ZenohConfig(), ZenohConfig(config_file=str(on))):
+        assert zenoh_config(cfg).get_json("transport/shared_memory/enabled") == "false"
+    asked = ZenohConfig(shared_memory=True)
+    assert zenoh_config(asked).get_json("transport/shared_memory/enabled") == "true"
