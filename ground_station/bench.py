@@ -534,6 +534,7 @@ cfg = zenoh.Config()
 cfg.insert_json5("mode", '"peer"')
 cfg.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
 cfg.insert_json5("scouting/multicast/enabled", "false")
+cfg.insert_json5("transport/shared_memory/enabled", "false")  # as negdamp's own sessions
 s = zenoh.open(cfg)
 n = [0]
 sub = s.declare_subscriber("negdamp/**", lambda x: n.__setitem__(0, n[0] + 1))

@@ -20,6 +20,14 @@ ROOT = Path(__file__).resolve().parents[1]
 UNITS = ("negdamp-device.service", "negdamp-ground.service", "negdamp-router.service")
 
 
+def _zenoh_file(path: Path) -> zenoh.Config:
+    """A deployment's Zenoh file as a plain session in this test uses it, shared memory off as in
+    negdamp's own sessions (exiting processes left segments behind in /dev/shm)."""
+    cfg = zenoh.Config.from_file(str(path))
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
+    return cfg
+
+
 def _unit(path: Path) -> configparser.ConfigParser:
     cp = configparser.ConfigParser(strict=False, interpolation=None)
     cp.optionxform = str  # type: ignore[assignment,method-assign]
@@ -159,7 +167,7 @@ def test_tls_refuses_no_certificate_a_strangers_certificate_and_a_wrong_password
         )
         wait_listening(int(str(lab["port"])))
         # The real thing first: the generated station configuration connects.
-        ok = zenoh.open(zenoh.Config.from_file(str(conf / "station-station-1.json5")))
+        ok = zenoh.open(_zenoh_file(conf / "station-station-1.json5"))
         ok.close()
         cases = {
             "no certificate": _variant(
@@ -182,7 +190,7 @@ def test_tls_refuses_no_certificate_a_strangers_certificate_and_a_wrong_password
         }
         for what, path in cases.items():
             with pytest.raises(zenoh.ZError, match="Unable to connect"):
-                zenoh.open(zenoh.Config.from_file(str(path)))
+                zenoh.open(_zenoh_file(path))
             # … and a negdamp process says so, without a traceback.
             proc = negdamp(
                 "ground",
@@ -226,7 +234,7 @@ def test_only_the_ground_station_identity_can_command_a_device(
         procs.append(device)
         # Watching the device as the ground station's identity (subscribing is allowed to all).
         obs = Observer(None, "exo1", config_file=str(conf / "station-station-1.json5"))
-        rogue = zenoh.open(zenoh.Config.from_file(str(conf / "device-exo2.json5")))
+        rogue = zenoh.open(_zenoh_file(conf / "device-exo2.json5"))
         try:
             first = wait_for("the device's status", obs.last_status, 30.0)
             # Another authenticated identity (device exo2) sends well-formed β commands, newer

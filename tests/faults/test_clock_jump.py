@@ -104,6 +104,7 @@ import zenoh
 c = zenoh.Config()
 c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
 c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("transport/shared_memory/enabled", "false")  # as negdamp's own sessions
 s = zenoh.open(c)
 print(json.dumps({
     "time": time.time(),
