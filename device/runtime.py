@@ -233,14 +233,11 @@ class DeviceCore:
     # --- watchdog and β target -----------------------------------------------------------------
 
     def link_ok(self, now: float) -> bool:
-        alive = self.link.station_alive
-        if alive is False:
+        """A station not known to be gone and, when assisting adaptively, a β command (or the
+        start of adaptive mode) within ``command_timeout_s``."""
+        if self.link.station_alive is False:
             return False
-        if self.mode is Mode.ADAPTIVE and self.state is DeviceState.ASSISTING:
-            since = self.last_cmd_t if self.last_cmd_t is not None else self.t0
-            if now - since > self.cfg.command_timeout_s:
-                return False
-        return True
+        return not self._watch_commands or now - self._cmd_since <= self._timeout
 
     def beta_target(self, now: float, ok: bool) -> tuple[float, int]:
         """Target β and device flags for this tick."""
@@ -428,6 +425,7 @@ class DeviceCore:
 
 
 def _work_histogram(work_us: Sequence[float]) -> np.ndarray[tuple[int], np.dtype[np.int64]]:
+    """Counts of ``work_us`` in the bins of the whole-run histogram (the last takes the rest)."""
     bins = np.minimum(
         (np.asarray(work_us, dtype=np.float64) / WORK_BIN_US).astype(np.int64), WORK_BINS - 1
     )

@@ -293,14 +293,13 @@ class Plant:
         self.logs: list[F64] = []
         self._closed = False
         self._ready: queue.Queue[tuple[Intent, F64, tuple[list[Any], ...]]] | None = None
-        self.truth_lists: tuple[list[Any], ...] = ()
-        """This chunk's terrain, phase (L, R), heel strikes (L, R), speed and ``gait_cost`` (the
-        metabolic cost apart from the hips, W; zeros without one), as lists."""
         self.recent: collections.deque[tuple[int, F64, tuple[list[Any], ...]]] = collections.deque(
             maxlen=RECENT_CHUNKS
         )
         """(first tick, log, truth lists) of the latest chunks, oldest first: the ground truth of
-        recent ticks, read a telemetry batch at a time (:meth:`SimBackend.truth_columns`)."""
+        recent ticks, read a telemetry batch at a time (:meth:`SimBackend.truth_columns`). The
+        truth lists are the chunk's terrain, phase (L, R), heel strikes (L, R), speed and
+        ``gait_cost`` (the metabolic cost apart from the hips, W; zeros without one)."""
         self._refill()
         if prefetch:
             # Live runs: the next chunk is prepared in a background thread while this one is
@@ -323,9 +322,8 @@ class Plant:
         legs[:, DQ] = self._ch[0, :, DQD]
         c = p.counts_per_rad
         legs[:, Q_ENC] = np.round(legs[:, Q] * c) / c
-        st = legs
         z = 0.0
-        self.sample = (float(st[0, Q_ENC]), float(st[1, Q_ENC]), z, z, True, z, z)
+        self.sample = (float(legs[0, Q_ENC]), float(legs[1, Q_ENC]), z, z, True, z, z)
         """After the last tick, what a read returns, in the order of
         :class:`device.controller.Measurement`: encoder angles, encoder velocities, encoder_ok,
         motor torques."""
@@ -381,7 +379,6 @@ class Plant:
             it, ch, truth = self._prepare()
         else:
             it, ch, truth = self._ready.get()
-        self.truth_lists = truth
         n = len(it.t_s)
         self._ch = ch
         self._log = ch[:, :, LOG0:].transpose(2, 1, 0)  # (row, leg, tick), a view
@@ -396,11 +393,6 @@ class Plant:
     def close(self) -> None:
         """Stop the prefetch thread (if any)."""
         self._closed = True
-
-    @property
-    def index(self) -> int:
-        """Index within :attr:`chunk` of the next tick to advance."""
-        return self._i
 
     def advance(self, tau_left_nm: float, tau_right_nm: float) -> None:
         """Apply the motor commands (N·m at the joint) for one tick."""
