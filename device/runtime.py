@@ -53,6 +53,9 @@ _BETA_RAMP = int(DeviceFlag.BETA_RAMP)
 OVERRUN_EVENT_S = 0.005
 """A wake-up this late is reported as an event (the first ``MAX_OVERRUN_EVENTS`` of a run)."""
 MAX_OVERRUN_EVENTS = 50
+IDLE_MARGIN_S = 0.001
+"""No step of a backend's deferred work (:meth:`Backend.idle`, a few hundred µs at most) starts
+later than this before the next deadline: the loop's sleep-then-spin keeps its time."""
 WORK_BIN_US = 0.1
 """Resolution of the whole-run per-tick work histogram (:meth:`DeviceCore.run_work_us`)."""
 WORK_BINS = 20_000
@@ -484,6 +487,12 @@ def _loop(
     cpu_pct = 0.0
     overruns = 0
     status_every = first._status_every
+    # Deferred backend work (the simulator's next chunk of intent): steps of it after each tick,
+    # on this thread, in the tick's slack, outside the timed work; none starts later than
+    # IDLE_MARGIN_S before the next deadline. A fleet's backends take turns in starting first.
+    idle = [c.backend.idle for c in cores if c.backend.has_idle_work]
+    n_idle = len(idle)
+    turn = 0
     while not stop() and (n is None or first.tick < n):
         late = timer.wait()
         t = clock.now()
@@ -510,6 +519,13 @@ def _loop(
                 c.link.send("status", c.status(t, timer, cpu_pct))
             # Young generations with every status; everything every ~10 s (cheap once frozen).
             gc.collect(2 if first.tick % (50 * status_every) == 0 else 1)
+        if n_idle:
+            until = timer.next_deadline - IDLE_MARGIN_S
+            for j in range(n_idle):
+                if clock.now() >= until:
+                    break
+                idle[(turn + j) % n_idle]()
+            turn = (turn + 1) % n_idle
 
 
 def shutdown(cores: Sequence[DeviceCore], timer: LoopTimer, clock: Clock, ticks: int = 25) -> None:

@@ -307,6 +307,13 @@ class LoopTimer:
         """
         return self._tick
 
+    @property
+    def next_deadline(self) -> float:
+        """The clock time the next :meth:`wait` waits for (+inf before the first wait)."""
+        if self._anchor_t is None:
+            return math.inf
+        return self._anchor_t + (self._tick + 1 - self._anchor_tick) * self._period_s
+
     def wait(self) -> float:
         """Block until the next deadline; return this wake-up's lateness (s, >= 0) behind it."""
         clock = self._clock

@@ -3,13 +3,22 @@
 from __future__ import annotations
 
 import collections
+import threading
+from collections.abc import Callable
 
 import msgspec
 import numpy as np
 import pytest
 
 from device.backends.sim import SimBackend
-from device.runtime import COMMANDS_PER_TICK, WORK_BIN_US, WORK_KEPT, DeviceCore
+from device.runtime import (
+    COMMANDS_PER_TICK,
+    IDLE_MARGIN_S,
+    WORK_BIN_US,
+    WORK_KEPT,
+    DeviceCore,
+    run_loop,
+)
 from device.timing import FakeClock, LoopTimer
 from shared import protocol
 from shared.config import DeviceConfig, SubjectConfig, default_course
@@ -177,3 +186,56 @@ def test_the_summary_s_work_is_the_whole_run_s_not_the_latest_ticks() -> None:
     status = core.status(0.0, LoopTimer(DT, clock=FakeClock()), 0.0)
     assert status.loop.work_p50_us < 15.0  # the latest ticks were fast
     assert core.run_work_us(50) == core.run_work_us(50)  # reading it folds nothing away
+
+
+def test_the_loop_prepares_the_simulator_s_intent_in_its_slack() -> None:
+    """run_loop steps the backend's deferred work once after each tick, on its own thread, and
+    only for a backend that has some: every chunk of intent is ready before the tick needing it."""
+    subject = SubjectConfig(subject_id="t", height_m=1.73, mass_kg=65.8)
+    live = SimBackend(subject, default_course(), seed=1, chunk_s=0.2, prefetch=True)
+    core = DeviceCore(DeviceConfig(), live, InTestLink(), 0.0)
+    clock = FakeClock()
+    run_loop(
+        [core], LoopTimer(DT, clock=clock), clock, duration_s=2.0, should_stop=threading.Event()
+    )
+    assert core.tick == 1000
+    assert live._plant.k == 1000  # ten 100-tick chunks run …
+    assert live._plant.prepared_at_refill == 0  # … each prepared in the slack before it was due
+
+    calls: list[int] = []
+    quiet = SimBackend(subject, default_course(), seed=1)
+    quiet.idle = lambda: calls.append(1)  # type: ignore[method-assign]
+    core = DeviceCore(DeviceConfig(), quiet, InTestLink(), 0.0)
+    run_loop(
+        [core], LoopTimer(DT, clock=clock), clock, duration_s=0.1, should_stop=threading.Event()
+    )
+    assert calls == []  # has_idle_work is False: not even a call per tick
+
+
+def test_a_fleet_s_deferred_work_keeps_clear_of_the_next_deadline_and_takes_turns() -> None:
+    """Steps of deferred work start only while IDLE_MARGIN_S remains before the next deadline;
+    with several backends, each tick starts with the next one, so none is starved."""
+    subject = SubjectConfig(subject_id="t", height_m=1.73, mass_kg=65.8)
+    clock = FakeClock()
+    timer = LoopTimer(DT, clock=clock)
+    calls: list[tuple[int, int, float]] = []
+    cores = []
+    for i in range(3):
+        be = SimBackend(subject, default_course(), seed=i, chunk_s=0.2, prefetch=True)
+        step = be.idle
+
+        def idle(i: int = i, step: Callable[[], None] = step) -> None:
+            calls.append((timer.tick, i, timer.next_deadline - clock.now()))
+            clock.advance(0.0006)  # each step takes 0.6 ms of the 2 ms period
+            step()
+
+        be.idle = idle  # type: ignore[method-assign]
+        cores.append(DeviceCore(DeviceConfig(), be, InTestLink(), 0.0))
+    run_loop(cores, timer, clock, duration_s=2.0, should_stop=threading.Event())
+    assert all(left >= IDLE_MARGIN_S for _, _, left in calls)
+    per_tick = collections.Counter(tick for tick, _, _ in calls)
+    assert max(per_tick.values()) == 2  # 2 ms − 1 ms margin: two 0.6 ms steps, not three
+    firsts = [i for j, (tick, i, _) in enumerate(calls) if j == 0 or calls[j - 1][0] != tick]
+    assert firsts[:6] == [0, 1, 2, 0, 1, 2]
+    for c in cores:  # two steps a tick are plenty: every chunk was ready in time
+        assert c.backend._plant.prepared_at_refill == 0  # type: ignore[attr-defined]

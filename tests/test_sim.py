@@ -345,6 +345,54 @@ def test_truth_columns_are_each_tick_s_truth_across_chunks() -> None:
     assert be.truth_columns(115, 10) is None  # not all written yet
 
 
+def _live_run(be: SimBackend, ticks: int, idle_every: int | None) -> list[tuple[float, ...]]:
+    seen = []
+    for k in range(ticks):
+        m = be.read()
+        seen.append(tuple(m))
+        be.write(0.8 * m.dq_left, -0.5 * m.dq_right)
+        if idle_every is not None and k % idle_every == 0:
+            be.idle()
+    return seen
+
+
+def test_intent_prepared_in_steps_is_the_intent_prepared_whole() -> None:
+    """Live, the next chunk of intent is prepared one step per idle() in the loop's slack; the
+    closed loop must not see a difference from preparing each chunk whole when it starts, nor
+    from a loop that never calls idle() (each chunk is then finished in the tick needing it)."""
+
+    def backend(prefetch: bool) -> SimBackend:  # 100-tick chunks
+        return SimBackend(MEDIAN, LEVEL, seed=7, chunk_s=0.2, keep_truth=True, prefetch=prefetch)
+
+    whole, stepped, starved = backend(False), backend(True), backend(True)
+    assert not whole.has_idle_work
+    assert stepped.has_idle_work
+    ref = _live_run(whole, 1050, None)
+    assert _live_run(stepped, 1050, 1) == ref
+    assert _live_run(starved, 1050, None) == ref
+    a, b, c = whole.truth_log(), stepped.truth_log(), starved.truth_log()
+    for field in ("q", "dq", "tau_human", "tau_motor", "metabolic_w", "phase", "heel_strike"):
+        np.testing.assert_array_equal(getattr(b, field), getattr(a, field))
+        np.testing.assert_array_equal(getattr(c, field), getattr(a, field))
+    assert stepped._plant.prepared_at_refill == 0
+    assert starved._plant.prepared_at_refill == 10  # every chunk after the first
+
+
+def test_a_chunk_is_prepared_in_many_small_steps_well_before_it_is_needed() -> None:
+    be = SimBackend(MEDIAN, LEVEL, seed=7, chunk_s=0.2, prefetch=True)
+    plant = be._plant
+    steps = 0
+    while plant._prepared is None:
+        be.idle()
+        steps += 1
+        assert steps < 30, "a chunk must be ready after a few idle() steps"
+    assert steps >= 8  # split: each step is a fraction of the ~1.5 ms a chunk costs whole
+    be.idle()  # nothing under way: does nothing
+    assert plant._prepared is not None
+    be.close()
+    assert plant._next is None
+
+
 def test_truth_log_requires_keep_truth() -> None:
     be = SimBackend(MEDIAN, LEVEL, seed=3)
     be.write(0.0, 0.0)

@@ -108,6 +108,22 @@ def test_first_wait_anchors_the_schedule() -> None:
     assert timer.stats().late_ticks == 0
 
 
+def test_next_deadline_is_what_the_next_wait_waits_for() -> None:
+    clock = FakeClock(5.0)
+    timer = LoopTimer(PERIOD, clock=clock)
+    assert timer.next_deadline == math.inf  # not anchored yet
+    timer.wait()
+    for _ in range(3):
+        due = timer.next_deadline
+        assert due == pytest.approx(5.0 + (timer.tick + 1) * PERIOD, abs=1e-12)
+        clock.advance(0.0003)
+        timer.wait()
+        assert clock.time == pytest.approx(due, abs=1e-12)
+    clock.advance(0.050)  # a long overrun re-anchors: the next deadline is a period after it
+    timer.wait()
+    assert timer.next_deadline == pytest.approx(clock.time + PERIOD, abs=1e-12)
+
+
 def test_injected_late_wakeups_are_counted_and_do_not_shift_the_schedule() -> None:
     model, hits = every_nth(100, 0.003)
     clock = FakeClock(T0, lateness=model)

@@ -58,7 +58,11 @@ class Backend(ABC):
     - :meth:`write` commands joint torques in N·m (flexion positive). Implementations clamp to
       their own hardware limits as a last line; the controller's limits come first.
     - :meth:`close` leaves the actuators at zero torque and is idempotent.
+    - :meth:`idle`, if overridden, does deferred work in small steps.
     """
+
+    has_idle_work = False
+    """Whether :meth:`idle` does anything: the loop calls it only then."""
 
     @abstractmethod
     def read(self) -> Measurement:
@@ -75,6 +79,12 @@ class Backend(ABC):
     @abstractmethod
     def close(self) -> None:
         """Zero torque and release the hardware; safe to call twice."""
+
+    def idle(self) -> None:
+        """Deferred work, one small step of it (well under a millisecond). The live loop calls
+        this on its own thread in the slack after each tick's work, when :attr:`has_idle_work`;
+        nothing here may block. The simulator prepares its next chunk of intent this way."""
+        return
 
     def truth(self) -> GroundTruth | None:
         """Ground truth for the latest tick; ``None`` for real hardware."""

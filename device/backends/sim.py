@@ -56,7 +56,11 @@ class TruthLog:
 
 
 class SimBackend(Backend):
-    """Human + motor model behind the :class:`Backend` interface (DESIGN §4)."""
+    """Human + motor model behind the :class:`Backend` interface (DESIGN §4).
+
+    ``prefetch`` (live runs) prepares the next chunk of intent in steps, one per :meth:`idle`
+    call, while the current one runs; without it (offline runs) a chunk is prepared whole in the
+    tick that starts it. The numbers are the same either way."""
 
     def __init__(
         self,
@@ -104,6 +108,8 @@ class SimBackend(Backend):
             # The write is then the plant's own advance: one Python call fewer in every tick,
             # which a cold CPU charges microseconds for (docs/benchmarks.md, per-tick work).
             self.write = self._plant.advance  # type: ignore[method-assign]
+        self.has_idle_work = prefetch
+        self.idle = self._plant.idle  # type: ignore[method-assign]
 
     def read(self) -> Measurement:
         # The plant's sample is in Measurement's order; tuple.__new__ makes the named tuple in C,
@@ -130,7 +136,7 @@ class SimBackend(Backend):
         )
 
     def close(self) -> None:
-        """Stop the intent prefetch thread; the simulated motors simply stop being advanced."""
+        """The simulated motors simply stop being advanced."""
         self._plant.close()
 
     @property

@@ -26,7 +26,9 @@ continuous), stored as six Fourier harmonics and rescaled to the exact peaks.
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +36,9 @@ from numpy.typing import NDArray
 from shared.config import CourseConfig, Segment, Terrain, TurnDirection
 
 F64 = NDArray[np.float64]
+T = TypeVar("T")
+Steps = Generator[None, None, T]
+"""Work done in steps: each ``next()`` runs one stage; the last one returns the result."""
 HARMONICS = 6
 TERRAIN_CODES: tuple[Terrain, ...] = tuple(Terrain)
 """Integer code of each terrain in arrays and on the wire: its index here."""
@@ -153,6 +158,16 @@ def blend(values: F64, boundaries_s: F64, t: F64, width_s: float) -> F64:
     return out
 
 
+def run_steps(steps: Steps[T]) -> T:
+    """Run stepped work to its end; its result."""
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            result: T = done.value
+            return result
+
+
 class OUNoise:
     """Unit-variance Ornstein–Uhlenbeck noise on a coarse grid, extended on demand (deterministic).
 
@@ -169,7 +184,9 @@ class OUNoise:
         self.rate_hz = rate_hz
         self._rng = rng
         self._a = math.exp(-1.0 / (self.rate_hz * tau_s))
-        self._grid: list[F64] = [rng.standard_normal(channels)]
+        self._grid: F64 = rng.standard_normal((1, channels))
+        """Grid points (point, channel), one array: a chunk reads it without first assembling an
+        array out of hundreds of rows (which had cost ~0.3 ms a chunk at 50 Hz)."""
         self._base = 0
         """Grid index of ``_grid[0]``."""
 
@@ -179,11 +196,13 @@ class OUNoise:
         have = self._base + len(self._grid)
         if need > have:
             a, b = self._a, math.sqrt(1.0 - self._a * self._a)
-            eps = b * self._rng.standard_normal((need - have, self._grid[0].size))
+            eps = b * self._rng.standard_normal((need - have, self._grid.shape[1]))
+            new = np.empty_like(eps)
             x = self._grid[-1]
-            for e in eps:
+            for i, e in enumerate(eps):
                 x = a * x + e
-                self._grid.append(x)
+                new[i] = x
+            self._grid = np.concatenate((self._grid, new))
             have = need
         x = t * self.rate_hz
         j = np.floor(x).astype(np.intp)
@@ -194,13 +213,13 @@ class OUNoise:
                 f"(kept from {self._base / self.rate_hz:.2f} s)"
             )
         # Catmull–Rom interpolation: C¹, so the intent's velocity and acceleration stay smooth.
-        g = np.asarray(self._grid)
+        g = self._grid
         base = self._base
         p0, p1 = g[np.maximum(j - 1, 0) - base], g[j - base]
         p2, p3 = g[j + 1 - base], g[np.minimum(j + 2, have - 1) - base]
         keep_from = first - 1 - math.ceil(self.KEEP_S * self.rate_hz)
         if keep_from > base:
-            del self._grid[: keep_from - base]
+            self._grid = g[keep_from - base :]  # a view; the next extension copies
             self._base = keep_from
         u = (x - j)[:, None]
         out: F64 = 0.5 * (
@@ -278,10 +297,18 @@ class IntentGenerator:
 
     def chunk(self, n_ticks: int) -> Intent:
         """The next ``n_ticks`` of intent (continuous with the previous chunk)."""
+        return run_steps(self.chunk_steps(n_ticks))
+
+    def chunk_steps(self, n_ticks: int) -> Steps[Intent]:
+        """:meth:`chunk` in steps: a generator that yields between stages of a few hundred
+        microseconds and returns the intent. A live device runs one step in the slack after each
+        tick (:meth:`device.sim.plant.Plant.idle`), on the loop's own thread: the same numbers as
+        :meth:`chunk`, without a second thread contending for the interpreter."""
         k0 = self._next_tick
         t = np.arange(k0, k0 + n_ticks, dtype=np.float64) * self.dt
         self._next_tick += n_ticks
         p = blend(self._params, self._bounds, t, self.course.transition_s)
+        yield
         mid, half = p[:, 0:2], p[:, 2:4]
         f_stride, walking, stance_frac, speed = p[:, 4], p[:, 5], p[:, 6], p[:, 7]
         coef = p[:, 8:]
@@ -289,11 +316,14 @@ class IntentGenerator:
         f = f_stride * (1.0 + v * self._noise_rhythm.at(t)[:, 0])
         phase_l = self._phase + np.cumsum(f) * self.dt
         self._phase = float(phase_l[-1])
+        yield
         walking_w = walking[:, None]
         half = half * (1.0 + 1.5 * v * self._noise_amp.at(t)) * walking_w
+        yield
         # Postural sway while standing (≈0.3°), a drifting offset (≈0.5°) while walking.
         sway = np.radians(0.3 + 0.2 * walking_w) * self._noise_mid.at(t)
         mid = mid + sway
+        yield
 
         phases = np.stack([phase_l, phase_l + 0.5], axis=1)
         q = np.empty((n_ticks, 2))
@@ -308,6 +338,7 @@ class IntentGenerator:
         # powers of z by repeated multiplication are far cheaper than 2K sin/cos per tick.
         a0, a, b = coef[:, 0], coef[:, 1 : HARMONICS + 1], coef[:, HARMONICS + 1 :]
         ab = a - 1j * b
+        yield
         for leg in range(2):
             z = np.exp(2j * np.pi * phases[:, leg])
             zk = np.ones_like(z)
@@ -326,6 +357,7 @@ class IntentGenerator:
             q[:, leg] = mid[:, leg] + h * c
             dq[:, leg] = dmid[:, leg] + dh * c + h * dc * f
             ddq[:, leg] = ddmid[:, leg] + ddh * c + 2.0 * dh * dc * f + h * ddc * f * f
+            yield
 
         frac = phases - np.floor(phases)
         e = self.EDGE

@@ -37,8 +37,6 @@ from __future__ import annotations
 
 import collections
 import math
-import queue
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -48,11 +46,13 @@ from numpy.typing import NDArray
 
 from device.sim.anthropometry import GRAVITY_M_S2, leg_params
 from device.sim.energetics import hip_cost_w
-from device.sim.gait import Intent, IntentGenerator, OUNoise
+from device.sim.gait import Intent, IntentGenerator, OUNoise, Steps, run_steps
 from device.sim.jit import JIT, compiled, jit
 from shared.config import MotorConfig, SubjectConfig
 
 F64 = NDArray[np.float64]
+Prepared = tuple[Intent, F64, tuple[list[Any], ...]]
+"""A chunk ready to run: its intent, its per-tick coefficients and log, its truth lists."""
 ADAPT_BINS = 50
 STANCE_INERTIA_FRACTION = 0.02
 """Extra inertia of the stance leg, as a fraction of M·L² (the body it carries)."""
@@ -291,8 +291,14 @@ class Plant:
         """Keep every tick's ground truth (offline runs); otherwise only the current chunk's."""
         self.chunks: list[Intent] = []
         self.logs: list[F64] = []
-        self._closed = False
-        self._ready: queue.Queue[tuple[Intent, F64, tuple[list[Any], ...]]] | None = None
+        self._prefetch = prefetch
+        self._next: Steps[Prepared] | None = None
+        """The next chunk, being prepared one step per :meth:`idle` (live runs)."""
+        self._prepared: Prepared | None = None
+        """The next chunk, ready."""
+        self.prepared_at_refill = 0
+        """Chunks that were not ready when needed and were finished in the tick that needed them
+        (the loop gave :meth:`idle` too few calls): each is a tick a few milliseconds long."""
         self.recent: collections.deque[tuple[int, F64, tuple[list[Any], ...]]] = collections.deque(
             maxlen=RECENT_CHUNKS
         )
@@ -301,14 +307,6 @@ class Plant:
         truth lists are the chunk's terrain, phase (L, R), heel strikes (L, R), speed and
         ``gait_cost`` (the metabolic cost apart from the hips, W; zeros without one)."""
         self._refill()
-        if prefetch:
-            # Live runs: the next chunk is prepared in a background thread while this one is
-            # consumed, so no tick pays for generating intent (a few ms of numpy per chunk).
-            self._ready = queue.Queue(maxsize=1)
-            self._thread = threading.Thread(
-                target=self._prefetch_loop, name="negdamp-sim-intent", daemon=True
-            )
-            self._thread.start()
         # The kernel, compiled (or loaded from numba's cache) now rather than in the first tick,
         # on scratch copies of the very arrays it will get: the entry point for their types.
         self._kernel = (
@@ -328,9 +326,11 @@ class Plant:
         :class:`device.controller.Measurement`: encoder angles, encoder velocities, encoder_ok,
         motor torques."""
 
-    def _prepare(self) -> tuple[Intent, F64, tuple[list[Any], ...]]:
-        """The next chunk of intent and its per-tick coefficients (pure numpy, no loop state)."""
-        it = self._intent.chunk(self._chunk_ticks)
+    def _prepare(self) -> Steps[Prepared]:
+        """The next chunk of intent and its per-tick coefficients (pure numpy, no loop state), in
+        steps of a few hundred microseconds (:meth:`idle`)."""
+        it = yield from self._intent.chunk_steps(self._chunk_ticks)
+        yield
         p = self.p
         n = len(it.t_s)
         sig = it.stance_weight
@@ -342,6 +342,7 @@ class Plant:
         ch[:, :, QD] = it.q
         ch[:, :, DQD] = it.dq
         ch[:, :, FF] = inertia * it.ddq + grav * np.sin(it.q) - load * np.sin(it.q - it.q_mid)
+        yield
         ch[:, :, GRAV] = grav
         ch[:, :, LOAD] = load
         ch[:, :, MID] = it.q_mid
@@ -349,8 +350,10 @@ class Plant:
         ch[:, :, NOISE] = self._noise.at(it.t_s) * p.noise_nm
         ch[:, :, BIN] = np.clip(np.floor(it.phase * ADAPT_BINS), 0, ADAPT_BINS - 1)
         ch[:, :, STAND] = 1.0 - it.walking[:, None]
+        yield
         # Ground truth as plain lists, so that reading one tick of it costs list lookups only.
         gait = self._gait_cost(it.terrain, it.speed_m_s) if self._gait_cost else np.zeros(n)
+        yield
         truth = (
             it.terrain.tolist(),
             it.phase[:, 0].tolist(),
@@ -362,23 +365,35 @@ class Plant:
         )
         return it, ch, truth
 
-    def _prefetch_loop(self) -> None:
-        ready = self._ready
-        assert ready is not None
-        while not self._closed:
-            item = self._prepare()
-            while not self._closed:
-                try:
-                    ready.put(item, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
+    def idle(self) -> None:
+        """One step of preparing the next chunk, if one is under way: at most a few hundred
+        microseconds. The live loop calls it in the slack after each tick's work, so intent is
+        generated on the loop's own thread and no tick pays for a whole chunk.
+
+        It used to be a background thread. numpy lets go of the interpreter lock inside many of
+        its operations and takes it back right after, so while that thread worked the loop, waking
+        from its sleep, kept finding the lock taken again and waited whole switch intervals: a
+        0.4–1.7 ms late wake-up at about one chunk in four (docs/benchmarks.md, late ticks)."""
+        steps = self._next
+        if steps is None:
+            return
+        try:
+            next(steps)
+        except StopIteration as done:
+            self._prepared = done.value
+            self._next = None
 
     def _refill(self) -> None:
-        if self._ready is None:
-            it, ch, truth = self._prepare()
+        if not self._prefetch:
+            it, ch, truth = run_steps(self._prepare())
         else:
-            it, ch, truth = self._ready.get()
+            if self._prepared is None:  # the first chunk, or idle() was not called enough
+                if self._next is not None:
+                    self.prepared_at_refill += 1
+                self._prepared = run_steps(self._next or self._prepare())
+            it, ch, truth = self._prepared
+            self._prepared = None
+            self._next = self._prepare()
         n = len(it.t_s)
         self._ch = ch
         self._log = ch[:, :, LOG0:].transpose(2, 1, 0)  # (row, leg, tick), a view
@@ -391,8 +406,8 @@ class Plant:
             self.logs.append(self._log)
 
     def close(self) -> None:
-        """Stop the prefetch thread (if any)."""
-        self._closed = True
+        """Forget the chunk under preparation; :meth:`idle` then does nothing."""
+        self._next = None
 
     def advance(self, tau_left_nm: float, tau_right_nm: float) -> None:
         """Apply the motor commands (N·m at the joint) for one tick."""
