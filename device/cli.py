@@ -141,7 +141,9 @@ def run_cmd(args: argparse.Namespace) -> int:
         )
         links.append(link)
         cores.append(DeviceCore(dcfg, backend, link, clock.now()))
-    timer = LoopTimer(1.0 / cfg.controller.loop_hz, clock=clock)
+    # The first device's control law is run (and discarded) in the spin before each deadline,
+    # so the tick starts with it in cache: ~20 % less work per tick (docs/benchmarks.md).
+    timer = LoopTimer(1.0 / cfg.controller.loop_hz, clock=clock, before_spin=cores[0].warm)
     cpu0 = cpu_seconds()
     where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or (
         f"the endpoints of {cfg.zenoh.config_file}" if cfg.zenoh.config_file else "defaults"

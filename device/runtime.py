@@ -321,6 +321,15 @@ class DeviceCore:
         if len(rows) >= self._batch_size:
             self.flush(now)
 
+    def warm(self) -> None:
+        """Run the control law on the latest tick's measurement and discard the result: called
+        by the loop timer in its spin before the deadline (``LoopTimer(before_spin=...)``), so
+        the tick finds the law's code and data in the CPU's caches. Nothing changes: the law is
+        a pure function, and the backend is not touched (a hardware read may have effects)."""
+        rows = self._rows
+        if rows:
+            step(self.params, self.law, rows[-1][1], self.beta_applied, self.dt, _ASSIST)
+
     def flush(self, now: float) -> None:
         """Hand the current batch to the link (dropped and counted if the link is backed up)."""
         rows = self._rows

@@ -260,6 +260,11 @@ class LoopTimer:
     ``missed_deadlines``; :attr:`tick` jumps past them so ``tick·period`` still tracks time) and
     the schedule is re-anchored on this wake-up, the next deadline one period after it.
 
+    ``before_spin`` is called once per wait, after the sleep, when at least half the spin is
+    left: a few microseconds of work that readies the caches for the tick (the device runs its
+    control law once on the previous measurement and discards the result), in time the spin
+    would otherwise burn.
+
     Not thread-safe: one timer per loop, used only from the loop's thread. In CPython that thread
     should not share the interpreter with CPU-bound threads: after a sleep it needs the GIL back,
     which another busy thread may hold for up to ``sys.getswitchinterval()`` (5 ms by default).
@@ -274,6 +279,7 @@ class LoopTimer:
         late_threshold_s: float = 0.001,
         max_catchup_periods: int = 5,
         window: int = 5000,
+        before_spin: Callable[[], None] | None = None,
     ) -> None:
         if not (math.isfinite(period_s) and period_s > 0.0):
             raise ValueError(f"period_s must be finite and > 0, got {period_s}")
@@ -293,6 +299,7 @@ class LoopTimer:
         self._anchor_t: float | None = None
         self._anchor_tick = 0
         self._rec = _TickRecorder(period_s, late_threshold_s, window)
+        self._before_spin = before_spin
 
     @property
     def period_s(self) -> float:
@@ -348,6 +355,9 @@ class LoopTimer:
         if remaining > self._spin_s:
             clock.sleep(remaining - self._spin_s)
             now = clock.now()
+            if self._before_spin is not None and deadline - now > 0.5 * self._spin_s:
+                self._before_spin()
+                now = clock.now()
         while now < deadline:
             t = clock.now()
             if t <= now:  # the clock does not advance while polled: sleep the rest instead

@@ -239,3 +239,16 @@ def test_a_fleet_s_deferred_work_keeps_clear_of_the_next_deadline_and_takes_turn
     assert firsts[:6] == [0, 1, 2, 0, 1, 2]
     for c in cores:  # two steps a tick are plenty: every chunk was ready in time
         assert c.backend._plant.prepared_at_refill == 0  # type: ignore[attr-defined]
+
+
+def test_warming_the_control_law_changes_nothing() -> None:
+    """The loop timer runs DeviceCore.warm in its spin: the law on the latest measurement, result
+    discarded; the device's state, its telemetry rows and the backend are untouched."""
+    core, link = make()
+    core.warm()  # no tick yet: nothing to warm with, and no error
+    run(core, 0.105)  # mid-batch: rows held
+    before = (core.law, core.beta_applied, core.tick, list(core._rows), core.backend.read())
+    sent = len(link.sent)
+    core.warm()
+    assert (core.law, core.beta_applied, core.tick, core._rows, core.backend.read()) == before
+    assert len(link.sent) == sent

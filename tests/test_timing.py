@@ -124,6 +124,26 @@ def test_next_deadline_is_what_the_next_wait_waits_for() -> None:
     assert timer.next_deadline == pytest.approx(clock.time + PERIOD, abs=1e-12)
 
 
+def test_before_spin_runs_once_per_wait_while_half_the_spin_is_left() -> None:
+    model, hits = every_nth(4, 0.00015)  # every 4th sleep overshoots into the spin by 0.15 ms
+    clock = FakeClock(T0, lateness=model, poll_s=1e-6)
+    seen: list[float] = []
+    timer = LoopTimer(
+        PERIOD, clock=clock, spin_s=0.0002, before_spin=lambda: seen.append(clock.now())
+    )
+    for _ in range(12):
+        timer.wait()
+    assert hits == [4, 8, 12]
+    assert len(seen) == 12 - 3  # the three late sleeps left less than half the spin: skipped
+    for t in seen:
+        assert t < T0 + PERIOD * 13  # always before a deadline, never after the wait
+    for k, t in enumerate(seen[:3]):  # at the sleep's end, the spin still ahead
+        assert t == pytest.approx(T0 + (k + 1) * PERIOD - 0.0002, abs=2e-6)
+    clock.advance(0.003)  # work past the next deadline: no sleep, no warming
+    timer.wait()
+    assert len(seen) == 9
+
+
 def test_injected_late_wakeups_are_counted_and_do_not_shift_the_schedule() -> None:
     model, hits = every_nth(100, 0.003)
     clock = FakeClock(T0, lateness=model)
