@@ -124,6 +124,8 @@ class DeviceCore:
         self.info = backend.metadata()
         self._with_truth = self.info.simulated
         self._rows: list[Row] = []
+        self._flushed_m: Measurement | None = None
+        """The measurement of the last tick flushed (what :meth:`warm` uses after a flush)."""
         self._tick0 = 0
         self._status_every = max(1, round(cfg.controller.loop_hz / cfg.status_hz))
         self._event_seq = 0
@@ -327,8 +329,9 @@ class DeviceCore:
         the tick finds the law's code and data in the CPU's caches. Nothing changes: the law is
         a pure function, and the backend is not touched (a hardware read may have effects)."""
         rows = self._rows
-        if rows:
-            step(self.params, self.law, rows[-1][1], self.beta_applied, self.dt, _ASSIST)
+        m = rows[-1][1] if rows else self._flushed_m
+        if m is not None:
+            step(self.params, self.law, m, self.beta_applied, self.dt, _ASSIST)
 
     def flush(self, now: float) -> None:
         """Hand the current batch to the link (dropped and counted if the link is backed up)."""
@@ -336,6 +339,7 @@ class DeviceCore:
         if not rows:
             return
         self._rows = []
+        self._flushed_m = rows[-1][1]
         tick0 = self._tick0
         self._batch_seq += 1
         truth = None

@@ -241,14 +241,30 @@ def test_a_fleet_s_deferred_work_keeps_clear_of_the_next_deadline_and_takes_turn
         assert c.backend._plant.prepared_at_refill == 0  # type: ignore[attr-defined]
 
 
-def test_warming_the_control_law_changes_nothing() -> None:
+def test_warming_the_control_law_changes_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
     """The loop timer runs DeviceCore.warm in its spin: the law on the latest measurement, result
     discarded; the device's state, its telemetry rows and the backend are untouched."""
+    from device import runtime  # noqa: PLC0415
+
+    laws: list[object] = []
+    law = runtime.step
+
+    def counted(*args: object) -> object:
+        laws.append(args[2])
+        return law(*args)  # type: ignore[arg-type]
+
     core, link = make()
+    monkeypatch.setattr(runtime, "step", counted)
     core.warm()  # no tick yet: nothing to warm with, and no error
-    run(core, 0.105)  # mid-batch: rows held
-    before = (core.law, core.beta_applied, core.tick, list(core._rows), core.backend.read())
-    sent = len(link.sent)
-    core.warm()
-    assert (core.law, core.beta_applied, core.tick, core._rows, core.backend.read()) == before
-    assert len(link.sent) == sent
+    assert laws == []
+    for ticks in (52, 60):  # mid-batch (two rows held), then right after a flush (none)
+        run(core, ticks * DT - core.tick * DT)
+        assert core.tick == ticks
+        before = (core.law, core.beta_applied, core.tick, list(core._rows), core.backend.read())
+        sent = len(link.sent)
+        n, latest = len(laws), laws[-1]  # what the latest tick's law was given
+        core.warm()
+        assert len(laws) == n + 1  # the law did run …
+        assert laws[-1] is latest  # … on the latest tick's measurement
+        assert (core.law, core.beta_applied, core.tick, core._rows, core.backend.read()) == before
+        assert len(link.sent) == sent
