@@ -195,6 +195,7 @@ class Station:
                 history=t.history,
                 max_step=t.max_step,
                 fixed_beta=t.fixed_beta,
+                defer_sync=True,  # synced right after each β is published (_next_trial)
             )
             if not tuner.repaired.clean:
                 log.warning("study %s repaired on resume: %s", tuner.study_name, tuner.repaired)
@@ -209,7 +210,9 @@ class Station:
             self._next_trial(tr)
         return tr
 
-    def _next_trial(self, tr: DeviceTrack, origin: float | None = None) -> None:
+    def _next_trial(self, tr: DeviceTrack, origin: float | None = None) -> float:
+        """Ask for the next β, publish it, then make the study durable (one fsync, after the β
+        is on its way): returns when it was published (``perf_counter``)."""
         assert tr.tuner is not None, "an observing station asks no tuner"
         prop = tr.tuner.ask(tr.last_context)
         self.cmd_seq += 1
@@ -224,6 +227,9 @@ class Station:
             follows_window=origin is not None,
         )
         self._publish_beta(tr)
+        published = time.perf_counter()
+        tr.tuner.sync()
+        return published
 
     def _publish_beta(self, tr: DeviceTrack) -> None:
         w = tr.window
@@ -266,8 +272,8 @@ class Station:
         if self.observe:
             tr.window = None  # until the next command is seen
         else:
-            self._next_trial(tr, origin=ended)
-            tr.tuner_ms.append((time.perf_counter() - t_tune) * 1e3)
+            published = self._next_trial(tr, origin=ended)
+            tr.tuner_ms.append((published - t_tune) * 1e3)
         tr.window_count += 1
         rec = protocol.TunerWindow(
             seq=tr.window_count,

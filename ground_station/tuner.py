@@ -8,8 +8,14 @@ restarted ground station continues the same study.
 
 Choices (documented here because they change behaviour):
 
-* Storage: ``optuna.storages.JournalStorage`` over ``journal.JournalFileBackend`` in
-  ``study_dir/negdamp-<device>-<user>.journal``; every ask/tell/fail is fsynced by Optuna.
+* Storage: ``optuna.storages.JournalStorage`` in ``study_dir/negdamp-<device>-<user>.journal``,
+  Optuna's journal file format and write lock (read by ``journal.JournalFileBackend``). Every
+  record is written when Optuna makes it (one ``write``, in the OS's page cache: a killed
+  process loses nothing), and ask/tell/fail fsync it before they return — unless the tuner was
+  opened with ``defer_sync=True``: then :meth:`Tuner.sync` does, once, which the ground station
+  calls right after publishing each new β. Optuna itself fsyncs every record (about five per
+  window); on this VM one fsync in ~300 takes 20–95 ms, which had put the β round trip over
+  its 50 ms target in one bench run of five.
 * Crash repair on open (none of it is fatal; all is reported in :class:`RepairReport`):
   a torn last line (partial record without ``\\n``, as ``kill -9`` mid-write leaves) is cut off
   before Optuna reads the file, because Optuna would append after it and break the file; trials
@@ -76,16 +82,17 @@ import tempfile
 import threading
 import time
 import warnings
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 import optuna
 from optuna.distributions import FloatDistribution
 from optuna.storages import BaseStorage, InMemoryStorage, JournalStorage
-from optuna.storages.journal import JournalFileBackend
+from optuna.storages.journal import BaseJournalBackend, JournalFileBackend, JournalFileSymlinkLock
 from optuna.trial import FrozenTrial, TrialState
 
 from ground_station.windowing import Context
@@ -237,6 +244,42 @@ def _cut_tail(path: Path, n_bytes: int) -> None:
         os.close(fd)
 
 
+class _JournalFile(BaseJournalBackend):
+    """A study's journal file: read by Optuna's own backend, appended here with Optuna's lock and
+    line format, fsynced by :meth:`sync` rather than after every record."""
+
+    def __init__(self, path: str) -> None:
+        self._reader = JournalFileBackend(path)  # creates the file if missing
+        self._lock = JournalFileSymlinkLock(path)
+        self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+        self.unsynced = False
+        """Records written since the last fsync."""
+
+    def read_logs(self, log_number_from: int) -> Iterable[dict[str, Any]]:
+        return self._reader.read_logs(log_number_from)
+
+    def append_logs(self, logs: list[dict[str, Any]]) -> None:
+        data = memoryview(
+            ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs) + "\n").encode()
+        )
+        self._lock.acquire()
+        try:
+            while data:  # one write(2) for a regular file, unless interrupted or the disk fills
+                data = data[os.write(self._fd, data) :]
+        finally:
+            self._lock.release()
+        self.unsynced = True
+
+    def sync(self) -> None:
+        if self.unsynced:
+            os.fsync(self._fd)
+            self.unsynced = False
+
+    def close(self) -> None:
+        self.sync()
+        os.close(self._fd)
+
+
 class Tuner:
     """Bayesian optimization of β (paper §II-B) with Optuna's ask/tell interface.
 
@@ -247,6 +290,11 @@ class Tuner:
     window was invalid (standing still, faults, link gaps: DESIGN §3). At most one trial is
     pending at a time. On open, crash damage is repaired and described in :attr:`repaired`.
     Not reentrant across processes (see :class:`StudyInUseError`); thread-safe within one.
+
+    Every ask/tell/fail is durable (fsynced) when it returns; with ``defer_sync=True`` its
+    records are written (a killed process loses none) and made durable by the next
+    :meth:`sync` or :meth:`close` — the ground station syncs right after publishing each β, so
+    that no disk flush stands between a window's end and the device's new β.
     """
 
     repaired: RepairReport
@@ -270,6 +318,7 @@ class Tuner:
         candidates: int = 24,
         max_step: float | None = None,
         anchor: str = "model",
+        defer_sync: bool = False,
     ) -> None:
         for what, value in (("device_id", device_id), ("user_id", user_id)):
             if not isinstance(value, str) or not _ID_RE.fullmatch(value):
@@ -319,14 +368,18 @@ class Tuner:
         self._lock = threading.RLock()
         self._pending: Proposal | None = None
         self._closed = False
+        self._defer_sync = defer_sync
 
         self._study_dir.mkdir(parents=True, exist_ok=True)
         self._owner_fd = self._acquire_owner_lock()
         try:
             self._open(seed, n_startup_trials, sampler)
         except BaseException:
+            if hasattr(self, "_journal"):
+                self._journal.close()
             os.close(self._owner_fd)
             raise
+        self._journal.sync()  # what opening repaired
 
     # -- opening and repair ------------------------------------------------------------------
 
@@ -354,7 +407,8 @@ class Tuner:
             optuna_lock.unlink()
 
         _quiet_optuna()
-        self._storage: BaseStorage = JournalStorage(JournalFileBackend(str(path)))
+        self._journal = _JournalFile(str(path))
+        self._storage: BaseStorage = JournalStorage(self._journal)
         try:
             existing_id: int | None = self._storage.get_study_id_from_name(self.study_name)
         except KeyError:
@@ -445,7 +499,19 @@ class Tuner:
             trial = self._study.ask()
             beta = trial.suggest_float(_PARAM, self._beta_min, self._beta_max)
             self._pending = Proposal(trial.number, beta)
+            self._synced()
             return self._pending
+
+    def sync(self) -> None:
+        """Make every record written so far durable (one fsync; nothing when there is none).
+        Needed only with ``defer_sync=True``; :meth:`close` does it too."""
+        with self._lock:
+            self._check_open()
+            self._journal.sync()
+
+    def _synced(self) -> None:
+        if not self._defer_sync:
+            self._journal.sync()
 
     def _enqueued_beta(self, context: Context | None) -> float | None:
         """The strategy's β for the next trial, or None to let the study's sampler draw it."""
@@ -576,6 +642,7 @@ class Tuner:
                 self._contexts[trial_number] = tuple(context.values())
             self._study.tell(trial_number, float(objective))
             self._clear_pending(trial_number)
+            self._synced()
 
     def fail(self, trial_number: int, reason: str) -> None:
         """Mark the trial FAIL (an invalid window, never scored); ``reason`` is kept."""
@@ -586,6 +653,7 @@ class Tuner:
             self._check_running(trial_number)
             self._finish_failed(trial_number, reason)
             self._clear_pending(trial_number)
+            self._synced()
 
     def _finish_failed(self, trial_number: int, reason: str) -> None:
         trial_id = self._storage.get_trial_id_from_study_id_trial_number(
@@ -645,7 +713,10 @@ class Tuner:
         with self._lock:
             if not self._closed:
                 self._closed = True
-                os.close(self._owner_fd)
+                try:
+                    self._journal.close()
+                finally:
+                    os.close(self._owner_fd)
 
     def __enter__(self) -> Tuner:
         return self

@@ -56,6 +56,10 @@ def test_every_gap_is_counted_and_bad_telemetry_rejected(tmp_path: Path) -> None
         # The station asked its tuner for a first β and published it for the device.
         assert tr.window is not None
         assert 1.0 <= tr.window.beta <= 2.5
+        # Its journal is fsynced once, after the β went out, not per record before it.
+        assert tr.tuner is not None
+        assert tr.tuner._defer_sync
+        assert not tr.tuner._journal.unsynced
     finally:
         pub.undeclare()
         station.close()

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import optuna
 import pytest
+from optuna.trial import TrialState
 
 from ground_station.tuner import (
     RESTART_REASON,
@@ -187,16 +188,20 @@ def test_studies_are_per_device_and_user(open_tuner: OpenTuner) -> None:
     assert other.ask().trial_number == 0
 
 
+@pytest.mark.parametrize("defer_sync", [False, True])
 def test_running_trial_after_sigkill_is_failed_on_reopen(
-    open_tuner: OpenTuner, tmp_path: Path
+    open_tuner: OpenTuner, tmp_path: Path, defer_sync: bool
 ) -> None:
+    """Also with ``defer_sync`` and no sync() ever called: every record was written when made,
+    so a killed process loses none of them (only a kernel crash could, before the fsync)."""
     child = textwrap.dedent(
         """
         import sys
         from pathlib import Path
         from ground_station.tuner import Tuner
 
-        tuner = Tuner(Path(sys.argv[1]), sys.argv[2], sys.argv[3], seed=3)
+        defer = sys.argv[4] == "1"
+        tuner = Tuner(Path(sys.argv[1]), sys.argv[2], sys.argv[3], seed=3, defer_sync=defer)
         for _ in range(4):
             p = tuner.ask()
             tuner.tell(p.trial_number, -((p.beta - 1.9) ** 2))
@@ -206,7 +211,7 @@ def test_running_trial_after_sigkill_is_failed_on_reopen(
         """
     )
     with subprocess.Popen(
-        [sys.executable, "-c", child, str(tmp_path), DEVICE, USER],
+        [sys.executable, "-c", child, str(tmp_path), DEVICE, USER, str(int(defer_sync))],
         cwd=ROOT,
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
@@ -235,6 +240,58 @@ def test_running_trial_after_sigkill_is_failed_on_reopen(
     assert proposal.trial_number == 5
     tuner.tell(proposal.trial_number, concave(proposal.beta))
     assert tuner.history()[5].state == "COMPLETE"
+
+
+def test_each_ask_tell_and_fail_is_fsynced_unless_deferred_to_sync(
+    open_tuner: OpenTuner, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fsyncs: list[int] = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (fsyncs.append(fd), real_fsync(fd))[1])
+    now = open_tuner(tmp_path / "now")
+    p = now.ask()
+    assert len(fsyncs) == 2  # what opening wrote (the study), then the ask
+    now.tell(p.trial_number, 1.0)
+    p = now.ask()
+    now.fail(p.trial_number, "standing still")
+    assert len(fsyncs) == 5  # one per call, however many records each wrote
+    fsyncs.clear()
+    later = open_tuner(tmp_path / "later", defer_sync=True)
+    fsyncs.clear()
+    p = later.ask()
+    later.tell(p.trial_number, 1.0)
+    p = later.ask()
+    assert fsyncs == []
+    # Written all the same: another reader of the file sees the told trial before any fsync.
+    reader = optuna.load_study(
+        study_name=later.study_name,
+        storage=optuna.storages.JournalStorage(
+            optuna.storages.journal.JournalFileBackend(str(later.journal_path))
+        ),
+    )
+    assert [t.state for t in reader.trials] == [TrialState.COMPLETE, TrialState.RUNNING]
+    later.sync()
+    assert len(fsyncs) == 1
+    later.sync()  # nothing new written: no flush
+    assert len(fsyncs) == 1
+    later.tell(p.trial_number, 2.0)
+    later.close()  # closing makes it durable
+    assert len(fsyncs) == 2
+
+
+def test_the_journal_is_optuna_s_own_format(open_tuner: OpenTuner) -> None:
+    """Written by the tuner's own appender, read by plain Optuna (e.g. optuna-dashboard)."""
+    tuner = open_tuner(seed=1)
+    betas = run_trials(tuner, 5)
+    tuner.close()
+    study = optuna.load_study(
+        study_name=tuner.study_name,
+        storage=optuna.storages.JournalStorage(
+            optuna.storages.journal.JournalFileBackend(str(tuner.journal_path))
+        ),
+    )
+    assert [t.params["beta"] for t in study.trials] == betas
+    assert [t.value for t in study.trials] == [concave(b) for b in betas]
 
 
 def test_torn_last_line_is_cut_and_study_kept(open_tuner: OpenTuner, tmp_path: Path) -> None:
