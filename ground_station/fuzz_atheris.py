@@ -15,7 +15,6 @@ from __future__ import annotations
 import atexit
 import json
 import sys
-import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -52,7 +51,10 @@ def seed_corpus(folder: Path) -> None:
 
 def main() -> None:
     if len(sys.argv) < 2 or sys.argv[1].startswith("-"):
-        sys.exit("usage: python -m ground_station.fuzz_atheris OUT.json [libFuzzer flags]")
+        sys.exit(
+            "usage: python -m ground_station.fuzz_atheris OUT.json [libFuzzer flags]"
+            " (the corpus goes to OUT-corpus/ beside it)"
+        )
     out = Path(sys.argv[1])
     t0 = time.perf_counter()
 
@@ -69,7 +71,10 @@ def main() -> None:
 
     atexit.register(report)
     _report.append(report)
-    corpus = Path(tempfile.mkdtemp(prefix="negdamp-atheris-"))
+    # Beside OUT.json, in the caller's folder: libFuzzer ends the process with C's exit, so a
+    # temporary folder of our own would never be removed (one was left in /tmp per run).
+    corpus = out.parent / f"{out.stem}-corpus"
+    corpus.mkdir(parents=True, exist_ok=True)
     seed_corpus(corpus)
     atheris.Setup([sys.argv[0], *sys.argv[2:], str(corpus)], one_input)
     atheris.Fuzz()

@@ -50,3 +50,7 @@ def test_coverage_guided_fuzzing_finds_no_crash(tmp_path: Path) -> None:
     assert got["inputs"] >= 3000
     assert got["verdicts"].get("accepted", 0) > 0
     assert {"malformed", "schema"} <= set(got["verdicts"]), got
+    # The corpus (seeds, then what libFuzzer kept) is beside the report, in the caller's folder,
+    # so nothing is left in the system's temporary folder.
+    corpus = tmp_path / "atheris-corpus"
+    assert any(p.name.startswith("seed-") for p in corpus.iterdir())
