@@ -25,6 +25,7 @@ from shared.config import DeviceConfig, SubjectConfig, default_course
 from shared.protocol import DeviceFlag, DeviceState
 
 DT = 0.002
+SUBJECT = SubjectConfig(subject_id="t", height_m=1.73, mass_kg=65.8)
 
 
 class InTestLink:
@@ -44,8 +45,7 @@ class InTestLink:
 
 
 def make(**cfg: object) -> tuple[DeviceCore, InTestLink]:
-    subject = SubjectConfig(subject_id="t", height_m=1.73, mass_kg=65.8)
-    backend = SimBackend(subject, default_course(), seed=1)
+    backend = SimBackend(SUBJECT, default_course(), seed=1)
     link = InTestLink()
     core = DeviceCore(msgspec.convert(cfg, DeviceConfig), backend, link, 0.0)
     return core, link
@@ -191,8 +191,7 @@ def test_the_summary_s_work_is_the_whole_run_s_not_the_latest_ticks() -> None:
 def test_the_loop_prepares_the_simulator_s_intent_in_its_slack() -> None:
     """run_loop steps the backend's deferred work once after each tick, on its own thread, and
     only for a backend that has some: every chunk of intent is ready before the tick needing it."""
-    subject = SubjectConfig(subject_id="t", height_m=1.73, mass_kg=65.8)
-    live = SimBackend(subject, default_course(), seed=1, chunk_s=0.2, prefetch=True)
+    live = SimBackend(SUBJECT, default_course(), seed=1, chunk_s=0.2, prefetch=True)
     core = DeviceCore(DeviceConfig(), live, InTestLink(), 0.0)
     clock = FakeClock()
     run_loop(
@@ -203,7 +202,7 @@ def test_the_loop_prepares_the_simulator_s_intent_in_its_slack() -> None:
     assert live._plant.prepared_at_refill == 0  # … each prepared in the slack before it was due
 
     calls: list[int] = []
-    quiet = SimBackend(subject, default_course(), seed=1)
+    quiet = SimBackend(SUBJECT, default_course(), seed=1)
     quiet.idle = lambda: calls.append(1)  # type: ignore[method-assign]
     core = DeviceCore(DeviceConfig(), quiet, InTestLink(), 0.0)
     run_loop(
@@ -215,13 +214,12 @@ def test_the_loop_prepares_the_simulator_s_intent_in_its_slack() -> None:
 def test_a_fleet_s_deferred_work_keeps_clear_of_the_next_deadline_and_takes_turns() -> None:
     """Steps of deferred work start only while IDLE_MARGIN_S remains before the next deadline;
     with several backends, each tick starts with the next one, so none is starved."""
-    subject = SubjectConfig(subject_id="t", height_m=1.73, mass_kg=65.8)
     clock = FakeClock()
     timer = LoopTimer(DT, clock=clock)
     calls: list[tuple[int, int, float]] = []
     cores = []
     for i in range(3):
-        be = SimBackend(subject, default_course(), seed=i, chunk_s=0.2, prefetch=True)
+        be = SimBackend(SUBJECT, default_course(), seed=i, chunk_s=0.2, prefetch=True)
         step = be.idle
 
         def idle(i: int = i, step: Callable[[], None] = step) -> None:

@@ -55,6 +55,14 @@ def open_tuner(tmp_path: Path) -> Iterator[OpenTuner]:
         tuner.close()
 
 
+def plain_optuna(tuner: Tuner) -> optuna.Study:
+    """The tuner's study as plain Optuna reads its journal (as optuna-dashboard would)."""
+    storage = optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(tuner.journal_path))
+    )
+    return optuna.load_study(study_name=tuner.study_name, storage=storage)
+
+
 def run_trials(tuner: Tuner, n: int, objective: Callable[[float], float] = concave) -> list[float]:
     betas = []
     for _ in range(n):
@@ -263,12 +271,7 @@ def test_each_ask_tell_and_fail_is_fsynced_unless_deferred_to_sync(
     p = later.ask()
     assert fsyncs == []
     # Written all the same: another reader of the file sees the told trial before any fsync.
-    reader = optuna.load_study(
-        study_name=later.study_name,
-        storage=optuna.storages.JournalStorage(
-            optuna.storages.journal.JournalFileBackend(str(later.journal_path))
-        ),
-    )
+    reader = plain_optuna(later)
     assert [t.state for t in reader.trials] == [TrialState.COMPLETE, TrialState.RUNNING]
     later.sync()
     assert len(fsyncs) == 1
@@ -284,12 +287,7 @@ def test_the_journal_is_optuna_s_own_format(open_tuner: OpenTuner) -> None:
     tuner = open_tuner(seed=1)
     betas = run_trials(tuner, 5)
     tuner.close()
-    study = optuna.load_study(
-        study_name=tuner.study_name,
-        storage=optuna.storages.JournalStorage(
-            optuna.storages.journal.JournalFileBackend(str(tuner.journal_path))
-        ),
-    )
+    study = plain_optuna(tuner)
     assert [t.params["beta"] for t in study.trials] == betas
     assert [t.value for t in study.trials] == [concave(b) for b in betas]
 
