@@ -6,6 +6,7 @@ that module needs hypothesis, a dev extra: the other benchmarks run without it."
 from __future__ import annotations
 
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -48,13 +49,29 @@ def _fuzz_result(name: str, seconds: float, verdicts: dict[str, int], ok: bool) 
     )
 
 
+RSS_HEADROOM_MB = 2048
+"""How far above the bench process's own peak the fuzzing process may grow (libFuzzer's
+``-rss_limit_mb``, whose default is 2048 MB in all)."""
+
+
+def rss_limit_mb() -> int:
+    """libFuzzer's memory limit for a child of this process. Linux carries a process's peak RSS
+    (``getrusage``'s ``ru_maxrss``, which libFuzzer checks) across fork and exec, so the child
+    starts at this process's peak: after the recording and fleet benches ~2.6 GB, over libFuzzer's
+    2 GB default before the first input (a whole ``negdamp bench`` ended there). The limit is that
+    peak plus :data:`RSS_HEADROOM_MB`, so a leak of that size is still libFuzzer's finding."""
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
+    return peak_kb // 1024 + RSS_HEADROOM_MB
+
+
 def _atheris(runs: int) -> BenchResult:
     """Coverage-guided (libFuzzer) over every decoder, ``runs`` inputs, in a process of its own."""
     with tempfile.TemporaryDirectory(prefix="negdamp-atheris-") as tmp:
         out = Path(tmp) / "atheris.json"
         proc = subprocess.run(
             [sys.executable, "-m", "ground_station.bench.fuzz_atheris", str(out), f"-runs={runs}",
-             "-max_len=4096", "-seed=1", f"-artifact_prefix={tmp}/"],
+             "-max_len=4096", "-seed=1", f"-rss_limit_mb={rss_limit_mb()}",
+             f"-artifact_prefix={tmp}/"],
             capture_output=True, text=True, timeout=3600, check=False,
         )  # fmt: skip
         if proc.returncode != 0:

@@ -54,3 +54,34 @@ def test_coverage_guided_fuzzing_finds_no_crash(tmp_path: Path) -> None:
     # so nothing is left in the system's temporary folder.
     corpus = tmp_path / "atheris-corpus"
     assert any(p.name.startswith("seed-") for p in corpus.iterdir())
+
+
+CHILD = """
+import subprocess, sys
+from ground_station.bench import fuzz_bench
+ballast = b"\\x01" * (600 << 20)  # a peak RSS of 600 MB, as a bench process has after others
+fuzz_bench.RSS_HEADROOM_MB = 100
+plain = subprocess.run(
+    [sys.executable, "-m", "ground_station.bench.fuzz_atheris", sys.argv[1] + "/plain.json",
+     "-runs=300000", "-rss_limit_mb=300", "-artifact_prefix=" + sys.argv[1] + "/"],
+    capture_output=True, text=True, timeout=120, check=False,
+)
+print("plain", plain.returncode, "out-of-memory" in plain.stderr)
+print("bench", fuzz_bench._atheris(300000).ok)
+"""
+
+
+def test_the_fuzzing_process_is_not_charged_the_bench_process_peak_memory(tmp_path: Path) -> None:
+    """Linux hands a process's peak RSS down through fork and exec, and libFuzzer checks it: from
+    a bench process at 600 MB a 300 MB limit fails before any input is tried (a whole ``negdamp
+    bench`` ended so at 2.6 GB against the 2 GB default), while the bench's limit (its own peak
+    plus headroom) lets the run through."""
+    proc = subprocess.run(
+        [sys.executable, "-c", CHILD, str(tmp_path)],
+        capture_output=True, text=True, timeout=240, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = dict(line.split(" ", 1) for line in proc.stdout.splitlines())
+    assert lines["plain"] != "0 False", proc.stdout  # the inherited peak is over 300 MB
+    assert lines["plain"].endswith("True"), proc.stdout
+    assert lines["bench"] == "True", proc.stdout
