@@ -535,29 +535,39 @@ class StationCore:
                 )
 
     def _feed(self, tr: DeviceTrack, b: protocol.TelemetryBatch, now: float) -> None:
-        """The batch's samples, one by one, into the window open at each."""
+        """The batch's samples into the window open at each: a collecting window takes a run of
+        samples at once (:meth:`Window.collect_batch`), anything else goes one by one."""
         fs = tr.rate.hz
         tcfg = self.cfg.tuner
         terrain = b.truth.terrain if b.truth is not None else None
-        for i in range(len(b)):
+        n = len(b)
+        i = 0
+        while i < n:
             w = tr.window
             if w is None:  # observing, and the next command has not been seen yet
                 return
-            t = b.t_s[i]
+            if fs is not None and (k := w.collect_batch(tcfg, fs, b, i, terrain)):
+                i += k
+                if w.full(tcfg, fs):
+                    t = b.t_s[i - 1]
+                    self._score(tr, fs, t, b.t_mono_s - (b.t_s[-1] - t))
+                continue
+            j, i = i, i + 1
+            t = b.t_s[j]
             ev = w.feed(
                 tcfg,
                 fs,
                 t,
-                b.beta[i],
-                b.beta_cmd_seq[i],
-                b.state[i],
-                b.fault[i],
-                b.q_left[i],
-                b.q_right[i],
-                b.dq_filt_left[i],
-                b.dq_filt_right[i],
-                b.flags[i],
-                None if terrain is None else terrain[i],
+                b.beta[j],
+                b.beta_cmd_seq[j],
+                b.state[j],
+                b.fault[j],
+                b.q_left[j],
+                b.q_right[j],
+                b.dq_filt_left[j],
+                b.dq_filt_right[j],
+                b.flags[j],
+                None if terrain is None else terrain[j],
             )
             if ev is Feed.APPLIED:
                 # The sample's own time on the device's monotonic clock (the batch was made at

@@ -10,6 +10,7 @@ Units: angle rad, jerk rad/s³, sampling rate Hz.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,8 +77,33 @@ def mean_abs_jerk(
     n = jerk_window_samples(fs_hz, window_s)
     if arr.size < n:
         raise ValueError(f"q has {arr.size} samples, fewer than the {n}-sample jerk window")
-    jerk = savgol_filter(arr, n, JERK_POLYORDER, deriv=3, delta=1.0 / fs_hz, mode="interp")
-    return float(np.mean(np.abs(jerk)))
+    return float(np.mean(np.abs(jerk_rad_s3(arr, n, fs_hz))))
+
+
+def jerk_rad_s3(q: FloatArray, n: int, fs_hz: float) -> FloatArray:
+    """The third derivative of ``q`` (at least ``n`` samples) by the Savitzky-Golay filter of
+    :func:`mean_abs_jerk`: ``savgol_filter(q, n, JERK_POLYORDER, deriv=3, delta=1/fs_hz,
+    mode="interp")``, to within float rounding (~1e-14 relative; tests/station/test_features.py),
+    from the filter's matrix (:func:`_jerk_operator`): a convolution inside, and at each edge a
+    matrix of the polynomial fit scipy makes there per call (0.6 ms of its 0.65 ms per leg and
+    window at 500 Hz, against ~0.03 ms here; scoring was 11 % of a station's work at 64 devices,
+    docs/benchmarks.md)."""
+    inner, left, right = _jerk_operator(n, fs_hz)
+    return np.concatenate([left @ q[:n], np.convolve(q, inner[::-1], mode="valid"), right @ q[-n:]])
+
+
+@functools.lru_cache(maxsize=16)
+def _jerk_operator(n: int, fs_hz: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The jerk filter on ``n`` samples as a matrix, by filtering the identity (the filter is
+    linear; column j is its answer to a unit sample at j), cut into its centre row (the
+    convolution weights of every sample with a full window around it) and the rows of the first
+    and last ``n // 2`` samples (scipy's edge fit to the first and last ``n`` samples)."""
+    op = savgol_filter(
+        np.eye(n), n, JERK_POLYORDER, deriv=3, delta=1.0 / fs_hz, mode="interp", axis=0
+    )
+    op.setflags(write=False)  # shared by every call (cached)
+    half = n // 2
+    return op[half], op[:half], op[half + 1 :]
 
 
 def objective(rom_rad: float, jerk: float, *, w_rom: float, w_jerk: float) -> float:

@@ -26,7 +26,7 @@ import numpy as np
 from device.controller import Flag
 from ground_station.station import features
 from shared.config import TunerConfig
-from shared.protocol import DeviceState
+from shared.protocol import DeviceState, TelemetryBatch
 
 _SWAP = int(Flag.SWAP)
 _ASSISTING = int(DeviceState.ASSISTING)
@@ -138,6 +138,51 @@ class Window:
         if fs_hz is None:
             return Feed.NOTHING
         return Feed.FULL if len(self.t) >= round(cfg.window_s * fs_hz) else Feed.NOTHING
+
+    def collect_batch(
+        self,
+        cfg: TunerConfig,
+        fs_hz: float,
+        b: TelemetryBatch,
+        start: int,
+        terrain: list[int] | None,
+    ) -> int:
+        """While collecting at a known rate: take the batch's samples from ``start`` at once, up
+        to what fills the window, if every one of them would be taken as :meth:`feed` takes it
+        (β and command as the window's, assisting, no fault). Returns how many it took: 0 when
+        one of them would not be (the caller then feeds them one by one, so that sample fails
+        the window exactly as :meth:`feed` says). The station's per-sample feed was 18 % of its
+        work at 64 devices (docs/benchmarks.md); the window after it is the same, field for field
+        (tests/station/test_windowing.py)."""
+        if self.phase != "collect":
+            return 0
+        end = min(len(b.t_s), start + round(cfg.window_s * fs_hz) - len(self.t))
+        if end <= start:
+            return 0
+        k = end - start
+        betas = b.beta[start:end]
+        if (
+            abs(max(betas) - self.beta) >= 1e-9
+            or abs(min(betas) - self.beta) >= 1e-9
+            or b.beta_cmd_seq[start:end].count(self.cmd_seq) != k
+            or b.state[start:end].count(_ASSISTING) != k
+            or b.fault[start:end].count(0) != k
+        ):
+            return 0
+        self.t.extend(b.t_s[start:end])
+        self.q_left.extend(b.q_left[start:end])
+        self.q_right.extend(b.q_right[start:end])
+        if terrain is not None:
+            self.terrain.extend(terrain[start:end])
+        self.swaps += sum([f & _SWAP for f in b.flags[start:end]])
+        self.extending += sum([d < 0.0 for d in b.dq_filt_left[start:end]]) + sum(
+            [d < 0.0 for d in b.dq_filt_right[start:end]]
+        )
+        return k
+
+    def full(self, cfg: TunerConfig, fs_hz: float) -> bool:
+        """``window_s`` of samples collected (what :meth:`feed` reports as :attr:`Feed.FULL`)."""
+        return len(self.t) >= round(cfg.window_s * fs_hz)
 
     def context(self, rom_rad: float) -> Context:
         n = max(1, len(self.t))

@@ -103,6 +103,24 @@ def test_jerk_window_samples_is_odd_and_scales_with_rate() -> None:
         f.jerk_window_samples(0.0)
 
 
+@pytest.mark.parametrize("fs_hz", [100.0, 333.3, 500.0, 1000.0])
+@pytest.mark.parametrize("extra", [0, 1, 2, 37, 925])
+def test_jerk_is_scipys_savitzky_golay_filter(fs_hz: float, extra: int) -> None:
+    """The cached matrix form of the jerk filter gives scipy's ``savgol_filter`` output, edges
+    included, for any length from one filter window up, at several rates."""
+    from scipy.signal import savgol_filter  # noqa: PLC0415
+
+    n = f.jerk_window_samples(fs_hz)
+    rng = np.random.default_rng(extra)
+    t = np.arange(n + extra) / fs_hz
+    q = 0.5 * np.sin(2 * np.pi * 0.9 * t + 1.0) + np.cumsum(rng.normal(0.0, 1e-3, t.size))
+    ref = savgol_filter(q, n, f.JERK_POLYORDER, deriv=3, delta=1.0 / fs_hz, mode="interp")
+    got = f.jerk_rad_s3(q, n, fs_hz)
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref)))
+    assert f.mean_abs_jerk(q, fs_hz) == pytest.approx(np.mean(np.abs(ref)), rel=1e-12)
+
+
 def test_jerk_rejects_window_shorter_than_filter() -> None:
     with pytest.raises(ValueError, match="fewer than the 75-sample jerk window"):
         f.mean_abs_jerk(np.zeros(50), FS)
