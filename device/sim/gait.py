@@ -42,6 +42,7 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from device.sim.jit import JIT, jit
 from shared.config import TERRAIN_CODES, CourseConfig, Segment, Terrain, TurnDirection
 
 F64 = NDArray[np.float64]
@@ -198,6 +199,31 @@ def run_steps(steps: Steps[T]) -> T:
             return result
 
 
+def _ar1_rows(x0: F64, a: float, eps: F64) -> F64:
+    """The AR(1) recursion x[i] = a·x[i−1] + eps[i] from x[−1] = ``x0``, channels on axis 1: one
+    numpy row at a time (no numba)."""
+    out = np.empty_like(eps)
+    x = x0
+    for i, e in enumerate(eps):
+        x = a * x + e
+        out[i] = x
+    return out
+
+
+@jit
+def _ar1_compiled(x0: F64, a: float, eps: F64) -> F64:
+    """:func:`_ar1_rows`, compiled: the same multiply and add per element in the same order, so
+    the same bits (tests/device/test_gait.py); the row loop's numpy calls were 28 ms of a 90 s
+    course's 0.2 s (docs/benchmarks.md, offline speed)."""
+    out = np.empty_like(eps)
+    x = x0.copy()
+    for i in range(eps.shape[0]):
+        for c in range(eps.shape[1]):
+            x[c] = a * x[c] + eps[i, c]
+            out[i, c] = x[c]
+    return out
+
+
 class OUNoise:
     """Unit-variance Ornstein–Uhlenbeck noise on a coarse grid, extended on demand (deterministic).
 
@@ -227,11 +253,8 @@ class OUNoise:
         if need > have:
             a, b = self._a, math.sqrt(1.0 - self._a * self._a)
             eps = b * self._rng.standard_normal((need - have, self._grid.shape[1]))
-            new = np.empty_like(eps)
-            x = self._grid[-1]
-            for i, e in enumerate(eps):
-                x = a * x + e
-                new[i] = x
+            ar1 = _ar1_compiled if JIT else _ar1_rows
+            new = ar1(self._grid[-1], a, eps)
             self._grid = np.concatenate((self._grid, new))
             have = need
         x = t * self.rate_hz

@@ -19,7 +19,7 @@ import pytest
 
 from device.backends.sim import SimBackend
 from device.controller import Flag, Measurement, Mode, Output, Params, State, step
-from device.sim import person, plant
+from device.sim import gait, person, plant
 from device.sim.anthropometry import leg_params
 from device.sim.gait import OUNoise
 from device.sim.runner import RunLog, simulate
@@ -490,6 +490,25 @@ def test_noise_grid_stays_bounded_and_output_unchanged() -> None:
     assert len(kept._grid) <= (OUNoise.KEEP_S + 1.0) * 50.0 + 5
     with pytest.raises(ValueError, match="forgotten"):
         kept.at(np.array([1.0]))
+
+
+def test_compiled_noise_recursion_gives_the_row_loops_bits() -> None:
+    """The OU grid's AR(1) recursion, compiled, is the numpy row loop's bit for bit (and the
+    light install, without numba, runs the row loop)."""
+    rng = np.random.default_rng(11)
+    for channels, rows in ((1, 1), (2, 300), (3, 1500), (2, 7)):
+        x0 = rng.standard_normal(channels)
+        eps = 0.3 * rng.standard_normal((rows, channels))
+        a = float(rng.uniform(0.5, 0.999))
+        want = gait._ar1_rows(x0, a, eps)
+        got = gait._ar1_compiled(x0, a, eps)
+        assert got.dtype == want.dtype
+        assert got.shape == want.shape
+        assert got.tobytes() == want.tobytes()
+        assert got[0, 0] != x0[0]  # the recursion ran
+    x0 = np.array([1.0])
+    np.testing.assert_array_equal(gait._ar1_compiled(x0, 0.5, np.zeros((2, 1))), [[0.5], [0.25]])
+    assert x0[0] == 1.0  # the caller's grid row is not written
 
 
 # --- the person's traits (device/sim/person.py)
