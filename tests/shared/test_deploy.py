@@ -614,8 +614,10 @@ def test_the_lab_keeps_its_safety_and_recovery_promises(
                     f" missed deadlines, rejected {after.commands_rejected}"
                 )
                 assert late <= bound, f"stop applied {1e3 * late:.1f} ms late, flood from {what}"
-                # Every junk command was counted: rejected as not a command, or overflow.
-                assert _junk_counted(after) - _junk_counted(before) == 10_000, after
+                # Every junk command was counted: rejected as not a command, or overflow. The
+                # running station's own β commands of those seconds (one per window) may find
+                # the queue full too and count as overflow: at most a few more.
+                assert 10_000 <= _junk_counted(after) - _junk_counted(before) <= 10_005, after
                 t_cmd = time.monotonic()
                 proc = negdamp(
                     "command", "exo1", "adaptive", "--zenoh-config", station_file, timeout=60
