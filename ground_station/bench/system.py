@@ -72,8 +72,9 @@ def bench_system(repeats: int) -> list[BenchResult]:
             "same tick back to back (warm caches)",
             warm,
             ratio=s["work_us_p50"] / warm,
-            target="≤ 20 µs median",
-            ok=s["work_us_p50"] <= 20.0,
+            # Issue #19's goal (docs/benchmarks.md, per-tick work; it was ≤ 20 µs before).
+            target="≤ 10 µs median",
+            ok=s["work_us_p50"] <= 10.0,
         ),
         result("per-tick work (demo, p99 over the run)", s["work_us_p99"], "µs"),
         result("device CPU (demo)", s["device_cpu_pct"], "% of a core"),
@@ -144,8 +145,9 @@ def _latencies(s: dict[str, Any]) -> list[BenchResult]:
             "ms",
             "p99",
             rtt_p99,
-            target="p99 ≤ 50 ms (window end → applied)",
-            ok=rtt_p99 is not None and rtt_p99 <= 50.0,
+            # Issue #19's goal on a quiet link (docs/benchmarks.md, β round trip by stage).
+            target="p99 ≤ 30 ms (window end → applied)",
+            ok=rtt_p99 is not None and rtt_p99 <= 30.0,
         ),
     ]
 
