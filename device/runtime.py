@@ -317,7 +317,7 @@ class DeviceCore:
 
     # long: the device's tick, flat on purpose (docs/architecture.md#the-device): every call costs
     # on a cold CPU; the rare paths (fallback, link loss) are functions of their own.
-    def step(self, now: float) -> None:  # noqa: PLR0912
+    def step(self, now: float) -> None:  # noqa: PLR0912, PLR0915
         m = self.backend.read()
         urgent = self._priority
         if urgent:
@@ -359,6 +359,8 @@ class DeviceCore:
             b = slew_beta(b, target, self._beta_step)
             dflags |= _BETA_RAMP
             self.beta_applied = b
+            if b == target:  # the ramp ends: this tick's batch goes out at once (below)
+                self._rows_cmd_seq = -1
         law_mode = _ASSIST if self._assisting and b > 0.0 else _TRANSPARENT
         self.law, out = step(self.params, self.law, m, b, self.dt, law_mode)
         tau_left, tau_right, _, _, _, _, flags, fault = out
@@ -376,9 +378,10 @@ class DeviceCore:
             self._tick0 = self.tick
         rows.append((now - self.t0, m, out, self.cmd_seq, flags | dflags, self._state_code))
         self.tick += 1
-        # The tick that takes up a new β command goes out at once, in a shorter batch: the
-        # station sees its β applied a tick later rather than up to a batch later (the largest
-        # stage of the β round trip, docs/benchmarks.md).
+        # The tick that takes up a new β command, and the tick its ramp reaches the β, go out at
+        # once, in a shorter batch: the station, which waits for the commanded β itself, sees
+        # it applied a tick later rather than up to a batch later (the largest stage of the β
+        # round trip, docs/benchmarks.md). The steady tick pays nothing for it.
         if len(rows) >= self._batch_size or self.cmd_seq != self._rows_cmd_seq:
             self._rows_cmd_seq = self.cmd_seq
             self.flush(now)

@@ -72,6 +72,30 @@ def test_beta_command_is_applied_through_the_slew_and_acknowledged() -> None:
     assert tel[-1].beta_cmd_seq[-1] == 1
 
 
+def test_the_ticks_taking_up_a_beta_and_reaching_it_go_out_at_once() -> None:
+    """The batch ends at the tick that takes up a new β command and at the tick its ramp lands
+    on it (what the station waits for), not up to ten ticks later; steady ticks batch by ten."""
+    core, link = make()
+    run(core, 0.1)
+    link.messages.clear()
+    link.commands.append(beta_cmd(1, 2.5))
+    run(core, 0.06)
+    tel = [m for k, m in link.messages if k == "telemetry"]
+    assert all(isinstance(m, protocol.TelemetryBatch) for m in tel)
+    rows = [(b, s) for m in tel for b, s in zip(m.beta, m.beta_cmd_seq, strict=True)]  # type: ignore[attr-defined]
+    take_up = next(i for i, (_, s) in enumerate(rows) if s == 1)
+    landed = next(i for i, (b, _) in enumerate(rows) if b == 2.5)
+    assert take_up < landed
+    ends = np.cumsum([len(m.t_s) for m in tel]) - 1  # type: ignore[attr-defined]
+    assert take_up in ends
+    assert landed in ends
+    assert max(len(m.t_s) for m in tel) == 10  # type: ignore[attr-defined]
+    # With no command, no early batch: ten ticks each.
+    link.messages.clear()
+    run(core, 0.1)
+    assert [len(m.t_s) for k, m in link.messages if k == "telemetry"] == [10] * 5  # type: ignore[attr-defined]
+
+
 def test_the_slew_steps_by_at_most_its_limit_and_lands_exactly_on_the_target() -> None:
     assert slew_beta(0.0, 1.0, 0.2) == 0.2
     assert slew_beta(1.0, 0.1, 0.2) == 0.8
