@@ -31,13 +31,19 @@ LIVE_TICKS = 300
 """How long each recorder stays, in ticks after its join (0.6 s at 500 Hz)."""
 
 
-def _ticks(path: Path) -> list[int]:
+def _ticks(path: Path) -> tuple[list[int], int]:
+    """The recorded ticks, sorted and unique, and how many batches repeat one recorded before
+    (batches are 10 ticks, or fewer where the device ends one early: a β taken up or reached)."""
     out: set[int] = set()
+    seen: set[int] = set()
+    repeats = 0
     for m in iter_messages(path):
         if m.topic.endswith("/telemetry"):
             b = protocol.TELEMETRY.decode(m.data)
+            repeats += b.tick0 in seen
+            seen.add(b.tick0)
             out.update(range(b.tick0, b.tick0 + len(b)))
-    return sorted(out)
+    return sorted(out), repeats
 
 
 def _join(connect: str, path: Path, latest: list[int]) -> tuple[int, list[int], int]:
@@ -51,9 +57,8 @@ def _join(connect: str, path: Path, latest: list[int]) -> tuple[int, list[int], 
         assert rec.error is None, rec.error
     finally:
         session.close()
-    raw = sum(1 for m in iter_messages(path) if m.topic.endswith("/telemetry"))
-    ticks = _ticks(path)
-    return at_join, ticks, raw - len(ticks) // 10
+    ticks, repeats = _ticks(path)
+    return at_join, ticks, repeats
 
 
 def test_twenty_late_joins_under_load_all_get_the_cached_head(tmp_path: Path) -> None:
