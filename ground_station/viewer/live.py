@@ -277,7 +277,19 @@ class LiveView:
         self.devices: dict[str, _Device] = {}
         self._styled_paths: set[str] = set()
         self._q: queue.Queue[tuple[str, Any] | None] = queue.Queue(max_queue)
-        self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id or str(uuid.uuid4()))
+        # Saving, Rerun's own batcher (what ``rr.log`` of status and windows goes through) flushes
+        # on the same period, not on its file-sink default of 200 ms: every chunk it makes costs
+        # the stream memory until the file closes (the .rrd footer's manifest), and at 200 ms
+        # that was ~80 MB an hour of the station's growth (docs/benchmarks.md, station memory).
+        # A viewer keeps the default.
+        batcher = (
+            rr.ChunkBatcherConfig(flush_tick=float(self.flush_s))
+            if opts.mode is Mode.SAVE
+            else None
+        )
+        self.rec = rr.RecordingStream(
+            APP_ID, recording_id=recording_id or str(uuid.uuid4()), batcher_config=batcher
+        )
         self._open_sink(on_url)
         self._thread = threading.Thread(target=self._run, name="rerun", daemon=True)
         if autostart:
