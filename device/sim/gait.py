@@ -213,7 +213,7 @@ def _ar1_rows(x0: F64, a: float, eps: F64) -> F64:
 @jit
 def _ar1_compiled(x0: F64, a: float, eps: F64) -> F64:
     """:func:`_ar1_rows`, compiled: the same multiply and add per element in the same order, so
-    the same bits (tests/device/test_gait.py); the row loop's numpy calls were 28 ms of a 90 s
+    the same bits (tests/device/test_sim.py); the row loop's numpy calls were 28 ms of a 90 s
     course's 0.2 s (docs/benchmarks.md, offline speed)."""
     out = np.empty_like(eps)
     x = x0.copy()
@@ -222,6 +222,10 @@ def _ar1_compiled(x0: F64, a: float, eps: F64) -> F64:
             x[c] = a * x[c] + eps[i, c]
             out[i, c] = x[c]
     return out
+
+
+_ar1 = _ar1_compiled if JIT else _ar1_rows
+"""The recursion the noise grid runs: compiled where numba is installed."""
 
 
 class OUNoise:
@@ -253,8 +257,7 @@ class OUNoise:
         if need > have:
             a, b = self._a, math.sqrt(1.0 - self._a * self._a)
             eps = b * self._rng.standard_normal((need - have, self._grid.shape[1]))
-            ar1 = _ar1_compiled if JIT else _ar1_rows
-            new = ar1(self._grid[-1], a, eps)
+            new = _ar1(self._grid[-1], a, eps)
             self._grid = np.concatenate((self._grid, new))
             have = need
         x = t * self.rate_hz

@@ -137,7 +137,7 @@ class Window:
         self.extending += (dq_filt_left < 0.0) + (dq_filt_right < 0.0)
         if fs_hz is None:
             return Feed.NOTHING
-        return Feed.FULL if len(self.t) >= round(cfg.window_s * fs_hz) else Feed.NOTHING
+        return Feed.FULL if self.full(cfg, fs_hz) else Feed.NOTHING
 
     def collect_batch(
         self,
