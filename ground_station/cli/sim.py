@@ -26,6 +26,7 @@ VARIANT_NAMES = (
     "context",
     "context-r2",
     "context-r3",
+    "context-diff",
     "random",
     "fixed",
 )

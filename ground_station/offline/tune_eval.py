@@ -131,6 +131,15 @@ VARIANTS: dict[str, Variant] = {
             )
             for radius in (2.0, 3.0)
         ),
+        Variant(
+            name="context-diff",
+            strategy="context",
+            history=TunerConfig().history,
+            max_step=TunerConfig().max_step,
+            anchor="differenced",
+            description="context, ±0.1 around the best of a quadratic fitted to f's changes "
+            "between consecutive windows of one gait (terrains' levels cancel)",
+        ),
         Variant(name="random", strategy="paper", sampler="random", description="random search"),
         Variant(name="fixed", strategy="fixed", description="fixed β = 2.3 (paper's treadmill)"),
     )

@@ -6,7 +6,10 @@
   the latest window's — terrain-agnostic features, no terrain classifier (paper §II-B adapts β
   per user and terrain; the features stand in for the terrain).
 * Trust region: the proposal stays within ``max_step`` of an anchor; by default the β maximizing
-  a quadratic least-squares fit of f(β) over the chosen windows.
+  a quadratic least-squares fit of f(β) over the chosen windows. The ``differenced`` anchor fits
+  the same quadratic to the *changes* of f between consecutive windows of one gait, so that what
+  differs between terrains (f ≈ 0.86 on stairs up, ≈ 0.5 on level ground, whatever β:
+  docs/tuner.md) cancels instead of being read as an effect of β.
 """
 
 from __future__ import annotations
@@ -26,6 +29,13 @@ CONTEXT_ATTR: Final = "context"
 """Trial attribute holding the window's context (kept in the journal)."""
 CONTEXT_SCALE: Final = (5.0, 10.0, 0.05)
 """What counts as one unit of gait difference: 5° of ROM, 10 steps/min, 0.05 stance fraction."""
+SAME_GAIT: Final = 2.0
+"""``differenced`` anchor: two consecutive windows whose contexts are farther apart than this (in
+units of :data:`CONTEXT_SCALE`) straddle a change of terrain, and their change of f is not used.
+One terrain's 2 s windows scatter by 0.8–1.5 units (mostly cadence, from two or three stance swaps
+per window); stairs up lie ≈ 4 units from level ground (docs/tuner.md)."""
+MIN_PAIRS: Final = 4
+"""``differenced`` anchor: fewer usable pairs than this leave β where it is."""
 
 
 def value_of(trial: FrozenTrial) -> float:
@@ -51,6 +61,39 @@ def model_best(chosen: list[FrozenTrial], beta_min: float, beta_max: float) -> f
     return float(grid[int(np.argmax(fit(grid)))])
 
 
+def differenced_best(
+    chosen: list[FrozenTrial], contexts: ContextIndex, beta_min: float, beta_max: float
+) -> float:
+    """β maximizing q(β) = a·β² + b·β fitted to f's changes between consecutive windows.
+
+    For each pair of consecutive trials (numbers n − 1 and n) in ``chosen`` whose contexts are
+    within :data:`SAME_GAIT`, f_n − f_(n−1) = q(β_n) − q(β_(n−1)) + noise: a terrain's (or the
+    person's slowly drifting) level cancels, β's effect remains. Least squares over the pairs;
+    a convex or flat fit puts the best at the bound its slope points to (the grid's argmax).
+    With fewer than :data:`MIN_PAIRS` pairs, or β spread under 0.05, the latest β."""
+    latest = float(chosen[-1].params[PARAM])
+    by_number = {t.number: t for t in chosen}
+    rows: list[tuple[float, float]] = []
+    changes: list[float] = []
+    scale = np.asarray(CONTEXT_SCALE)
+    for t in chosen:
+        before = by_number.get(t.number - 1)
+        if before is None:
+            continue
+        gap = (np.asarray(contexts.context_of(t)) - contexts.context_of(before)) / scale
+        if not float(np.linalg.norm(gap)) <= SAME_GAIT:  # also drops a missing (inf) context
+            continue
+        b0, b1 = float(before.params[PARAM]), float(t.params[PARAM])
+        rows.append((b1 * b1 - b0 * b0, b1 - b0))
+        changes.append(value_of(t) - value_of(before))
+    spread = np.ptp([float(t.params[PARAM]) for t in chosen])
+    if len(rows) < MIN_PAIRS or spread < 0.05:
+        return latest
+    (a, b), *_ = np.linalg.lstsq(np.asarray(rows), np.asarray(changes), rcond=None)
+    grid = np.linspace(beta_min, beta_max, 151)
+    return float(grid[int(np.argmax(a * grid * grid + b * grid))])
+
+
 class ContextIndex:
     """The contexts of a study's complete trials, one row per trial, read once each."""
 
@@ -63,7 +106,8 @@ class ContextIndex:
         """The context of a trial just told (what the journal now holds for it)."""
         self._contexts[trial_number] = tuple(context.values())
 
-    def _context_of(self, t: FrozenTrial) -> tuple[float, ...]:
+    def context_of(self, t: FrozenTrial) -> tuple[float, ...]:
+        """The context of a complete trial's window (all ``inf`` when it has none)."""
         c = self._contexts.get(t.number)
         if c is None:
             stored = t.user_attrs.get(CONTEXT_ATTR)
@@ -89,7 +133,7 @@ class ContextIndex:
         rows, last = self._rows, self._rows_last
         if len(rows) > len(done) or (len(rows) and done[len(rows) - 1].number != last):
             rows = np.empty((0, 3))
-        fresh = [self._context_of(t) for t in done[len(rows) :]]
+        fresh = [self.context_of(t) for t in done[len(rows) :]]
         if fresh:
             rows = np.vstack([rows, np.asarray(fresh)])
         self._rows, self._rows_last = rows, done[-1].number

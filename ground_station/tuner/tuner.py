@@ -67,7 +67,9 @@ from:
   For both, the proposal is kept within ``max_step`` of an *anchor* (a trust region): by default
   (``anchor="model"``) the β maximizing a quadratic least-squares fit of f(β) over the same
   windows, so the search stays near what those windows say is best, and a known terrain's best
-  is reached in one move; ``anchor="last"`` is the previous window's β.
+  is reached in one move; ``anchor="last"`` is the previous window's β; ``anchor="differenced"``
+  fits the quadratic to f's changes between consecutive windows of one gait, so that terrains'
+  different levels of f cancel (:func:`~ground_station.tuner.context.differenced_best`).
 * ``fixed``: β = ``fixed_beta`` every window (the paper's treadmill condition, 2.3).
 
 Random search is ``strategy="paper", sampler="random"``. The proposal of ``forget`` and
@@ -95,7 +97,14 @@ from optuna.storages import BaseStorage, InMemoryStorage, JournalStorage
 from optuna.trial import FrozenTrial, TrialState
 
 from ground_station.station.windowing import Context
-from ground_station.tuner.context import CONTEXT_ATTR, PARAM, ContextIndex, model_best, value_of
+from ground_station.tuner.context import (
+    CONTEXT_ATTR,
+    PARAM,
+    ContextIndex,
+    differenced_best,
+    model_best,
+    value_of,
+)
 from ground_station.tuner.journal import (
     JournalCorruptError,
     JournalFile,
@@ -121,6 +130,9 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 SAMPLERS: Final = ("tpe", "random")
+ANCHORS: Final = ("model", "last", "differenced")
+"""The trust region's centre: a quadratic fit of f(β), the previous β, or a quadratic fit of f's
+changes between consecutive windows (see the module docstring)."""
 STRATEGIES: Final = ("paper", "warm", "forget", "context", "fixed")
 WARM_START: Final = (2.3, None, None)
 """β of the first trials of a warm start: the paper's treadmill β, then β_min and β_max."""
@@ -214,8 +226,8 @@ def _check_settings(
     step = c.max_step
     if step is not None and not (math.isfinite(step) and step > 0):
         raise ValueError(f"max_step must be a positive number or None, got {step!r}")
-    if anchor not in ("last", "model"):
-        raise ValueError(f"anchor must be 'last' or 'model', got {anchor!r}")
+    if anchor not in ANCHORS:
+        raise ValueError(f"anchor must be one of {', '.join(ANCHORS)}, got {anchor!r}")
     _check_context(c)
 
 
@@ -266,8 +278,8 @@ class Tuner:
     ) -> None:
         """``config``: the search (β bounds, seed, strategy, history, trust region); ``sampler``
         (``tpe`` or ``random``), ``candidates`` (TPE's expected-improvement candidates of the
-        ``forget``/``context`` proposal) and ``anchor`` (``model`` or ``last``) are what only the
-        offline evaluation varies."""
+        ``forget``/``context`` proposal) and ``anchor`` (one of :data:`ANCHORS`) are what only
+        the offline evaluation varies."""
         _check_settings(device_id, user_id, config, sampler, candidates, anchor)
         self.strategy = str(config.strategy)
         self._history = config.history
@@ -447,11 +459,7 @@ class Tuner:
             # The trust region: TPE searches only within max_step of the anchor, and learns
             # only from the windows inside it (their β in the region's own distribution).
             last = float(trials[-1].params.get(PARAM, 0.5 * (lo + hi)))
-            anchor = (
-                model_best(chosen, self._beta_min, self._beta_max)
-                if self._anchor == "model" and chosen
-                else last
-            )
+            anchor = self._anchor_beta(chosen, last)
             lo, hi = max(lo, anchor - step), min(hi, anchor + step)
             chosen = [t for t in chosen if lo <= t.params[PARAM] <= hi]
         scratch = optuna.create_study(
@@ -466,6 +474,14 @@ class Tuner:
         scratch.add_trials([self._slim(t, lo, hi) for t in chosen])
         t = scratch.ask()
         return float(t.suggest_float(PARAM, lo, hi))
+
+    def _anchor_beta(self, chosen: list[FrozenTrial], last: float) -> float:
+        """The trust region's centre (:data:`ANCHORS`); ``last``: the previous window's β."""
+        if not chosen or self._anchor == "last":
+            return last
+        if self._anchor == "differenced":
+            return differenced_best(chosen, self._index, self._beta_min, self._beta_max)
+        return model_best(chosen, self._beta_min, self._beta_max)
 
     def _slim(self, trial: FrozenTrial, lo: float, hi: float) -> FrozenTrial:
         """β (in the search interval [lo, hi]) and f only, what TPE reads; cached per interval:

@@ -9,12 +9,24 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import optuna
 import pytest
+from optuna.distributions import FloatDistribution
+from optuna.trial import FrozenTrial
 
 from device.controller import Flag
 from ground_station.offline import tune_eval
 from ground_station.offline.experiments import draw_subjects
 from ground_station.station.windowing import Context, Feed, Window
+from ground_station.tuner.context import (
+    CONTEXT_ATTR,
+    CONTEXT_SCALE,
+    PARAM,
+    SAME_GAIT,
+    ContextIndex,
+    differenced_best,
+    model_best,
+)
 from ground_station.tuner.tuner import WARM_START, Tuner
 from shared.config import CourseConfig, Segment, Terrain, TunerConfig
 from shared.protocol import DeviceState
@@ -342,3 +354,61 @@ def test_tune_eval_runs_the_loop_and_measures_it() -> None:
     for c in ref.curves.values():
         assert 1.0 <= c.best_beta <= 2.5
         assert c.regret(c.best_beta) == pytest.approx(0.0, abs=1e-12)
+
+
+def _told(number: int, beta: float, f: float, context: Context) -> FrozenTrial:
+    return optuna.trial.create_trial(
+        params={PARAM: beta},
+        distributions={PARAM: FloatDistribution(1.0, 2.5)},
+        value=f,
+        user_attrs={CONTEXT_ATTR: context.values()},
+    )
+
+
+def test_differenced_anchor_is_not_fooled_by_a_terrain_s_level() -> None:
+    """Level ground at β near 1.2, then stairs up (f higher by 0.35 at any β) at β near 2.2;
+    the person's best is 1.5 on both. A quadratic through f(β) reads the stairs' level as β's
+    effect and puts the best at the top; the fit to consecutive windows' changes finds 1.5."""
+    best = 1.5
+    trials: list[FrozenTrial] = []
+    for i in range(20):
+        stairs = i >= 10
+        beta = (2.2 if stairs else 1.2) + (0.1 if i % 2 else -0.1)
+        f = (0.85 if stairs else 0.5) - 0.05 * (beta - best) ** 2
+        trials.append(_told(i, beta, f, STAIRS if stairs else LEVEL))
+    for number, t in enumerate(trials):
+        t.number = number
+    index = ContextIndex()
+    assert model_best(trials, 1.0, 2.5) == pytest.approx(2.5)
+    assert differenced_best(trials, index, 1.0, 2.5) == pytest.approx(best, abs=0.011)
+    # The one pair across the change of terrain is left out (its gait differs by more than
+    # SAME_GAIT); counted, it would pull the fit off.
+    gap = np.linalg.norm((np.subtract(STAIRS.values(), LEVEL.values())) / CONTEXT_SCALE)
+    assert gap > SAME_GAIT
+
+
+def test_differenced_anchor_keeps_beta_with_too_few_pairs() -> None:
+    """Windows that alternate between gaits give no usable pair: β stays where it is."""
+    trials = [
+        _told(i, 1.0 + 0.1 * i, 0.5 + 0.35 * (i % 2), STAIRS if i % 2 else LEVEL) for i in range(8)
+    ]
+    for number, t in enumerate(trials):
+        t.number = number
+    assert differenced_best(trials, ContextIndex(), 1.0, 2.5) == pytest.approx(1.7)
+
+
+def test_context_diff_variant_proposes_near_the_differenced_best(
+    tuners: list[Tuner], tmp_path: Path
+) -> None:
+    """The tuner with ``anchor="differenced"``: after windows of two gaits at different levels of
+    f, its proposals stay within max_step of the person's best, not at the bound."""
+    t = make(tuners, tmp_path, strategy="context", max_step=0.1, seed=3, anchor="differenced")
+    late = []
+    for i in range(60):
+        stairs = 20 <= i < 40
+        ctx = STAIRS if stairs else LEVEL
+        p = t.ask(ctx)
+        if i >= 45:
+            late.append(p.beta)
+        t.tell(p.trial_number, (0.85 if stairs else 0.5) - 0.05 * (p.beta - 1.6) ** 2, ctx)
+    assert max(abs(b - 1.6) for b in late) <= 0.1 + 0.1
