@@ -7,6 +7,7 @@ import dataclasses
 import json
 import sys
 import time
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,10 +17,12 @@ import msgspec
 
 from device.backends import BACKENDS, BackendOptions
 from device.rt import REALTIME_PRIORITY, CpuLatencyRequest, lock_memory, set_realtime
+from shared import argtypes as types
 from shared.config import (
     CourseConfig,
     DeviceConfig,
     Fallback,
+    MotorId,
     SubjectConfig,
     convert,
     load_toml,
@@ -44,6 +47,10 @@ if TYPE_CHECKING:  # the loop, its link and numpy load only when the device runs
     from shared import protocol
 
 
+_MOTOR_ID = typing.get_args(MotorId)[1]
+"""The CAN servo ids the configuration takes (its ``msgspec.Meta``): one source of truth."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE.toml", help="device configuration (TOML)")
     parser.add_argument("--device-id", help="overrides the configuration's device_id")
@@ -54,17 +61,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--can-channel", help="can-servo: CAN channel (config default can0)")
     parser.add_argument(
         "--motor-ids",
-        type=int,
+        type=types.integer(ge=_MOTOR_ID.ge, le=_MOTOR_ID.le, why="a CAN servo id"),
         nargs=2,
         metavar=("LEFT", "RIGHT"),
         help="can-servo: the servos' CAN ids, left then right (config default 1 2)",
     )
     parser.add_argument("--subject", metavar="FILE.toml", help="simulated subject")
     parser.add_argument("--course", metavar="FILE.toml", help="simulated terrain course")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=types.seed, default=0)
     parser.add_argument("--mode", choices=["adaptive", "fixed", "transparent"])
     parser.add_argument("--fallback", choices=[f.value for f in Fallback])
-    parser.add_argument("--duration", type=float, help="seconds to run (default: until stopped)")
+    parser.add_argument(
+        "--duration",
+        type=types.number(gt=0.0, unit="s"),
+        help="seconds to run (default: until stopped)",
+    )
     parser.add_argument("--summary", metavar="PATH", help="write a summary JSON at exit")
     parser.add_argument(
         "--mlock",
@@ -74,7 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--count",
-        type=int,
+        type=types.integer(ge=1, le=256),
         default=1,
         help="simulated devices in this process (a fleet): ids exo1 … exoN from the device id's "
         "prefix, seeds seed … seed+N−1 (default 1)",
@@ -320,13 +331,9 @@ def summary(
 def run_cmd(args: argparse.Namespace) -> int:
     from device.runtime import cpu_seconds, run_loop  # noqa: PLC0415 (a fast --help)
 
-    if args.duration is not None and not args.duration > 0:
-        raise NegdampError(f"--duration must be positive, got {args.duration}")
     cfg = load_config(args)
     subject = load_toml(args.subject, SubjectConfig) if args.subject else None
     course = load_toml(args.course, CourseConfig) if args.course else None
-    if not 1 <= args.count <= 256:
-        raise NegdampError(f"--count must be 1–256, got {args.count}")
     backends = make_backends(args, cfg, subject, course)
     # A short GIL switch interval: the loop thread gets the interpreter back within 0.5 ms of its
     # deadline even while the publisher thread is encoding (default 5 ms).

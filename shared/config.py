@@ -384,6 +384,14 @@ class StationConfig(_Config, frozen=True):
     zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
 
 
+class RouterConfig(_Config, frozen=True):
+    """The Zenoh router process (``negdamp router --config``): its ``[zenoh]`` table."""
+
+    zenoh: ZenohConfig = msgspec.field(
+        default_factory=lambda: ZenohConfig(mode=ZenohMode.ROUTER, listen=["tcp/0.0.0.0:7447"])
+    )
+
+
 class SimConfig(_Config, frozen=True):
     """The offline simulator's run settings."""
 

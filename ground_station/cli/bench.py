@@ -7,7 +7,7 @@ import argparse
 import math
 from typing import TYPE_CHECKING
 
-from shared.errors import NegdampError
+from shared import argtypes as types
 
 if TYPE_CHECKING:  # the benchmarks (scipy, numba, Optuna, …) load only when they run
     from ground_station.bench.common import BenchResult
@@ -40,16 +40,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run only these (soak, the hour-long demo, runs only when named)",
     )
     parser.add_argument(
-        "--soak-minutes", type=float, default=60.0, help="soak length (default 60 min)"
+        "--soak-minutes",
+        type=types.number(gt=0.0, unit="min"),
+        default=60.0,
+        help="soak length (default 60 min)",
     )
     parser.add_argument("--soak-out", help="soak output folder (default runs/soak-<timestamp>)")
-    parser.add_argument("--repeats", type=int, default=5, help="repetitions (median; default 5)")
+    parser.add_argument(
+        "--repeats", type=types.integer(ge=1), default=5, help="repetitions (median; default 5)"
+    )
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.repeats < 1:
-        raise NegdampError(f"--repeats must be at least 1, got {args.repeats}")
     from ground_station.bench.common import BenchReport, machine  # noqa: PLC0415 (fast --help)
     from ground_station.bench.runner import run_benchmarks  # noqa: PLC0415
     from ground_station.output import write_json  # noqa: PLC0415

@@ -17,6 +17,7 @@ from shared.config import (
     CourseConfig,
     DeviceConfig,
     MotorConfig,
+    RouterConfig,
     StationConfig,
     SubjectConfig,
     TunerConfig,
@@ -32,6 +33,7 @@ KINDS: dict[str, tuple[type[msgspec.Struct], str]] = {
     "course": (CourseConfig, "a terrain course: device/demo/sim --course"),
     "device": (DeviceConfig, "the device process: negdamp device --config"),
     "station": (StationConfig, "the ground station: negdamp ground --config"),
+    "router": (RouterConfig, "the Zenoh router: negdamp router --config"),
 }
 """Every kind of configuration file, and what takes it."""
 

@@ -17,9 +17,9 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TextIO
 
-from ground_station.cli import args as types
 from ground_station.launch import free_port, port_free
 from ground_station.viewer import live
+from shared import argtypes as types
 from shared.config import (
     DEFAULT_SUBJECT,
     CourseConfig,

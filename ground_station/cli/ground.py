@@ -10,8 +10,8 @@ from typing import TYPE_CHECKING
 
 import msgspec
 
-from ground_station.cli import args as types
 from ground_station.viewer import live
+from shared import argtypes as types
 from shared.config import StationConfig, TunerConfig, TunerStrategy, convert, load_toml
 from shared.errors import NegdampError
 from shared.transport import add_zenoh_arguments, checked_identity, zenoh_from_args
@@ -33,7 +33,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"{TunerConfig().strategy.value}; paper = the paper's optimizer; docs/tuner.md)",
     )
     parser.add_argument("--out", help="folder for windows.jsonl, telemetry and the summary")
-    parser.add_argument("--duration", type=float, help="seconds to run (default: until stopped)")
+    parser.add_argument(
+        "--duration",
+        type=types.number(gt=0.0, unit="s"),
+        help="seconds to run (default: until stopped)",
+    )
     parser.add_argument("--summary", metavar="PATH", help="write the summary JSON here at exit")
     parser.add_argument("--json", metavar="PATH", help="same as --summary")
     parser.add_argument("--quiet", action="store_true", help="no console status line")
@@ -107,8 +111,6 @@ def options(args: argparse.Namespace) -> process.Options:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.duration is not None and not args.duration > 0:
-        raise NegdampError(f"--duration must be positive, got {args.duration}")
     cfg = load_config(args)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     opts = options(args)

@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from shared import argtypes as types
 from shared.config import ZenohConfig
 from shared.shutdown import stop_on_signals
 from shared.transport import (
@@ -20,7 +21,11 @@ from shared.transport import (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--out", required=True, metavar="FILE.mcap")
-    parser.add_argument("--duration", type=float, help="seconds (default: until stopped)")
+    parser.add_argument(
+        "--duration",
+        type=types.number(gt=0.0, unit="s"),
+        help="seconds (default: until stopped)",
+    )
     parser.add_argument("--json", metavar="PATH", help="write messages, errors and CPU as JSON")
     add_zenoh_arguments(parser)
 

@@ -7,6 +7,7 @@ import math
 import sys
 import time
 import typing
+from collections.abc import Callable
 from pathlib import Path
 
 from device.rt import CpuLatencyRequest, set_realtime
@@ -159,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         t0 = time.monotonic()
         n = to_zenoh(path, session, speed=args.speed, prefix=args.prefix, start_s=args.start,
-                     end_s=args.end, skipped=skipped, progress=_progress)  # fmt: skip
+                     end_s=args.end, skipped=skipped, progress=_progress("sent"))  # fmt: skip
     finally:
         alone.cancel()
         session.close()
@@ -176,8 +177,13 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _progress(sent: int, total: int) -> None:
-    print(f"negdamp replay: {sent} of {total} messages sent", file=sys.stderr, flush=True)
+def _progress(done: str) -> Callable[[int, int], None]:
+    """Prints ``negdamp replay: N of TOTAL messages <done>`` (issue #17: silent for its length)."""
+
+    def report(n: int, total: int) -> None:
+        print(f"negdamp replay: {n} of {total} messages {done}", file=sys.stderr, flush=True)
+
+    return report
 
 
 def _to_rerun(args: argparse.Namespace, path: Path) -> int:
@@ -194,7 +200,8 @@ def _to_rerun(args: argparse.Namespace, path: Path) -> int:
     )
     skipped = Skipped()
     try:
-        n = to_rerun(path, view, speed=speed, start_s=args.start, end_s=args.end, skipped=skipped)
+        n = to_rerun(path, view, speed=speed, start_s=args.start, end_s=args.end,
+                     skipped=skipped, progress=_progress("shown"))  # fmt: skip
     finally:
         stats = view.close()
     _report_skipped(skipped)

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ground_station.cli import args as types
+from shared import argtypes as types
 from shared.config import ControllerConfig, SubjectConfig, Terrain, TunerConfig, load_toml
 from shared.errors import NegdampError
 

@@ -16,7 +16,7 @@ import zenoh
 from device.controller import Measurement, Mode, Output, Params, State, step
 from ground_station.analysis import metrics
 from ground_station.recording.quarantine import Skipped
-from ground_station.recording.reader import iter_decoded
+from ground_station.recording.reader import in_range, iter_decoded
 from ground_station.viewer.live import LiveView
 from shared import protocol
 from shared.collector import paused_gc
@@ -197,13 +197,18 @@ def to_rerun(
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
     skipped: Skipped | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> int:
     """Show a recording in Rerun exactly as the station showed it live: the same entities and
     blueprint (``ground_station.viewer.live``). ``speed`` 0 logs it all at once (saving an .rrd);
     1 paces it as recorded, for watching. Returns the number of messages shown; those that do not
-    decode are skipped, counted in ``skipped``."""
+    decode are skipped, counted in ``skipped``. ``progress(shown, total)`` is called about every
+    ``PROGRESS_S`` seconds, as :func:`to_zenoh` does (``total``: the messages in the range,
+    counted in a first pass over the file when ``progress`` is given)."""
     shown = 0
+    total = sum(1 for _ in in_range(path, start_s, end_s, Skipped())) if progress else 0
     t0_wall = clock()
+    next_report = t0_wall + PROGRESS_S
     skipped = skipped if skipped is not None else Skipped()
     for rel, m, msg in iter_decoded(path, skipped, start_s, end_s):
         if speed > 0:
@@ -222,4 +227,7 @@ def to_rerun(
         elif isinstance(msg, protocol.BetaCommand | protocol.ModeCommand):
             view.command(dev, msg)
         shown += 1
+        if progress is not None and clock() >= next_report:
+            progress(shown, total)
+            next_report += PROGRESS_S
     return shown

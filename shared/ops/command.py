@@ -23,8 +23,9 @@ import time
 
 import zenoh
 
+from shared import argtypes as types
 from shared import keys, protocol
-from shared.config import ZenohConfig
+from shared.config import ControllerConfig, ZenohConfig
 from shared.errors import NegdampError
 from shared.transport import (
     add_zenoh_arguments,
@@ -40,6 +41,9 @@ EXPECTED_STATE = {
     "fixed": "assisting",
     "clear_fault": "idle",
 }
+BETA_MIN, BETA_MAX = ControllerConfig().beta_min, ControllerConfig().beta_max
+"""The β a command may carry: the controller's default bounds, [1.0, 2.5] N·m·s/rad (paper §II-B,
+docs/architecture.md#control-law); a device refuses a β outside its own configured bounds."""
 RESEND_S = 0.25
 """Until confirmed, the command is sent again this often (each with a new seq)."""
 
@@ -52,8 +56,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=sorted(EXPECTED_STATE),
         help="mode command (default: none, with --beta)",
     )
-    parser.add_argument("--beta", type=float, help="send this β (adaptive mode)")
-    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait (default 5)")
+    parser.add_argument(
+        "--beta",
+        type=types.number(ge=BETA_MIN, le=BETA_MAX, unit="N·m·s/rad", why="the paper's β bounds"),
+        help=f"send this β (adaptive mode), in [{BETA_MIN:g}, {BETA_MAX:g}] N·m·s/rad",
+    )
+    parser.add_argument(
+        "--timeout",
+        type=types.number(gt=0.0, unit="s"),
+        default=5.0,
+        help="seconds to wait (default 5)",
+    )
     parser.add_argument(
         "--station-id",
         help="the station identity to command as (default: that of --zenoh-config, else "
@@ -106,8 +119,6 @@ def run(args: argparse.Namespace) -> int:
         raise NegdampError(str(exc)) from None
     if args.mode is None and args.beta is None:
         raise NegdampError("nothing to send: give a mode (stop, transparent, …) or --beta B")
-    if not args.timeout > 0:
-        raise NegdampError(f"--timeout must be positive, got {args.timeout}")
     zcfg = zenoh_from_args(ZenohConfig(), args)
     try:
         station = _station_id(args, zcfg)

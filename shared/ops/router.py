@@ -12,21 +12,20 @@ import sys
 
 import msgspec
 
-from shared.config import ZenohConfig, ZenohMode, _Config, load_toml
+from shared import argtypes as types
+from shared.config import RouterConfig, ZenohConfig, ZenohMode, load_toml
 from shared.errors import NegdampError
 from shared.shutdown import stop_on_signals
 from shared.transport import add_zenoh_arguments, endpoints, open_session, zenoh_from_args
 
 
-class RouterConfig(_Config, frozen=True):
-    zenoh: ZenohConfig = msgspec.field(
-        default_factory=lambda: ZenohConfig(mode=ZenohMode.ROUTER, listen=["tcp/0.0.0.0:7447"])
-    )
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE.toml", help="router configuration (TOML)")
-    parser.add_argument("--duration", type=float, help="seconds to run (default: until stopped)")
+    parser.add_argument(
+        "--duration",
+        type=types.number(gt=0.0, unit="s"),
+        help="seconds to run (default: until stopped)",
+    )
     add_zenoh_arguments(parser)
 
 

@@ -282,6 +282,37 @@ def test_screenshot_refuses_a_file_that_is_no_rerun_recording_and_a_missing_brow
     assert not (tmp_path / "s.png").exists()
 
 
+@pytest.mark.parametrize(
+    ("args", "needles"),
+    [
+        # issue #17: both exited 0 with "0 messages"
+        (["record", "-o", "{tmp}/r.mcap", "--duration", "-1"],
+         ["argument --duration: must be more than 0 s, got -1"]),
+        (["record", "-o", "{tmp}/r.mcap", "--duration", "nan"],
+         ["argument --duration: must be a finite number, got nan"]),
+        (["router", "--listen", "tcp/127.0.0.1:{port}", "--duration", "-1"],  # exited 0
+         ["argument --duration: must be more than 0 s, got -1"]),
+        (["command", "exo1", "--beta", "50"],
+         ["argument --beta: must be in [1, 2.5] N·m·s/rad (the paper's β bounds), got 50"]),
+        (["command", "exo1", "stop", "--timeout", "0"], ["argument --timeout", "got 0"]),
+        (["device", "--seed", "-1"], ["argument --seed", "got -1"]),
+        (["device", "--count", "0"], ["argument --count", "got 0"]),
+        (["device", "--backend", "can-servo", "--motor-ids", "0", "2"],
+         ["argument --motor-ids: must be in [1, 32] (a CAN servo id), got 0"]),
+        (["device", "--duration", "inf"], ["argument --duration", "finite"]),
+        (["ground", "--duration", "0"], ["argument --duration", "got 0"]),
+        (["bench", "--soak-minutes", "-1"], ["argument --soak-minutes", "min"]),
+        (["bench", "--repeats", "0"], ["argument --repeats", "got 0"]),
+    ],
+)  # fmt: skip
+def test_every_command_s_numbers_are_range_checked_at_the_parser(
+    tmp_path: Path, args: list[str], needles: list[str]
+) -> None:
+    argv = [a.format(tmp=tmp_path, port=free_port()) for a in args]
+    _assert_clean_error(negdamp(*argv, timeout=60), *needles)
+    assert not list(tmp_path.iterdir())  # refused before anything ran
+
+
 def test_record_and_replay_to_zenoh_warn_when_no_peer_is_there(
     short_recording: Path, tmp_path: Path
 ) -> None:
@@ -302,6 +333,36 @@ def test_record_and_replay_to_zenoh_warn_when_no_peer_is_there(
     assert len(progress) >= 2, proc.stderr  # one line every 2 s of a 5 s replay
     assert progress[0].startswith("negdamp replay: ")
     assert progress[0].endswith(f"of {len(list(_telemetry(short_recording)))} messages sent")
+
+
+def test_ground_warns_when_no_peer_is_there(tmp_path: Path) -> None:
+    """``ground`` pointed where nothing runs waited in silence (issue #17); now a named warning
+    within 5 s (the run is 4.5 s long)."""
+    port = free_port()
+    proc = negdamp("ground", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "4.5",
+                   "--no-record", "--rerun", "off", "--study-dir", str(tmp_path / "studies"),
+                   timeout=60)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert (
+        "negdamp ground ground: warning: no Zenoh peer or router reachable on "
+        f"tcp/127.0.0.1:{port} after 3 s"
+    ) in proc.stderr
+
+
+def test_paced_replay_to_rerun_shows_its_progress(short_recording: Path, tmp_path: Path) -> None:
+    """A paced ``replay --to rerun`` was silent for its whole length (issue #17); now it reports
+    as ``--to zenoh`` does, every 2 s."""
+    rrd = tmp_path / "r.rrd"
+    proc = negdamp("replay", str(short_recording), "--to", "rerun", "--speed", "1", "--rerun",
+                   "save", str(rrd), timeout=60)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    total = len(_telemetry(short_recording))
+    progress = [line for line in proc.stderr.splitlines() if " messages shown" in line]
+    assert len(progress) >= 2, proc.stderr  # one line every 2 s of a 5 s replay
+    for line in progress:
+        assert line.startswith("negdamp replay: ")
+        assert line.endswith(f" of {total} messages shown")
+    assert rrd.stat().st_size > 0
 
 
 def _telemetry(path: Path) -> list[bytes]:

@@ -134,7 +134,7 @@ def test_tune_eval_variant_names_match_the_library() -> None:
 
 # --- config show / check (issue #17 item 6) ----------------------------------------------------
 
-KINDS = ("controller", "motor", "tuner", "subject", "course", "device", "station")
+KINDS = ("controller", "motor", "tuner", "subject", "course", "device", "station", "router")
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -152,8 +152,8 @@ def test_config_show_kind_reads_back_with_check(tmp_path: Path, kind: str) -> No
 def test_config_show_all_names_each_kind() -> None:
     proc = negdamp("config", "show")
     assert proc.returncode == 0, proc.stderr
-    for kind in KINDS:
-        assert f"[{kind}]" in proc.stdout
+    for kind in KINDS:  # a kind of tables only (router: [zenoh]) shows as [kind.table]
+        assert f"[{kind}]" in proc.stdout or f"[{kind}." in proc.stdout
 
 
 # --- --help is light (issue #17 item 7) --------------------------------------------------------

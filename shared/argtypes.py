@@ -2,7 +2,8 @@
 the option's name, the range and the value (argparse's ``error: argument --X: …``, exit 2), never
 passed on to fail later as a traceback or a ``nan`` (issue #17).
 
-Light on purpose (no numpy): the subcommands' ``--help`` imports it.
+Light on purpose (no numpy): the subcommands' ``--help`` imports it; in ``shared`` so that the
+device's and the operator's commands (``device``, ``router``, ``command``) take it too.
 """
 
 from __future__ import annotations
