@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ground_station.analysis.bouts import loop_rate_hz
+from ground_station.analysis.bouts import loop_rate_hz, tick_grid
 from ground_station.analysis.terrain import terrain_summaries
 from ground_station.launch import log_tail, spawn, stop_child, wait_listening, wait_ready
 from ground_station.offline import experiments
@@ -524,10 +524,11 @@ def _fleet_row(d: dict[str, Any], gd: dict[str, Any]) -> dict[str, Any]:
 
 def _terrains(cols: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
     """Time, mean β and negative power per terrain (the paper's Fig. 8), at the loop rate the
-    telemetry shows."""
+    telemetry shows; velocity and power on the tick grid, not the jittery ``t_s``, as
+    ``negdamp analyze`` computes them (:func:`ground_station.report.report.analyze_device`)."""
     q = np.column_stack([cols["q_left"], cols["q_right"]])
     tau = np.column_stack([cols["tau_applied_left"], cols["tau_applied_right"]])
-    t = cols["t_s"]
+    t = tick_grid(cols["tick"], cols["t_s"])
     _, terrains = terrain_summaries(t, q, tau, cols["beta"], cols["terrain"], loop_rate_hz(t))
     return [
         {

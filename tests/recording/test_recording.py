@@ -120,6 +120,27 @@ def test_analyze_negative_power_is_per_leg_on_the_tick_grid(
     assert fw["negative_power_pct"] == pytest.approx(want, abs=0.05)
 
 
+def test_the_demo_s_negative_power_is_on_the_tick_grid(tmp_path: Path) -> None:
+    """The demo's summary differentiated against the jittery device time (issue #17), where
+    analyze uses the tick grid: with ticks up to 4 ms late, its level-walking negative power read
+    tens of percent instead of the leg-by-leg 0.2 %."""
+    from ground_station import demo  # noqa: PLC0415
+    from ground_station.analysis.bouts import loop_rate_hz  # noqa: PLC0415
+    from ground_station.analysis.terrain import terrain_summaries  # noqa: PLC0415
+
+    path = tmp_path / "s.mcap"
+    _write_session(path, seconds=25.0, jitter_s=0.004)
+    a = load(path)["exo1"].arrays
+    want = _independent_negative_power(path, TERRAIN_CODES.index(Terrain.LEVEL), 500.0)
+    fw = next(r for r in demo._terrains(a) if r["tag"] == "FW")
+    assert fw["negative_power_pct"] == pytest.approx(want, abs=0.05)
+    # Against t_s itself the same samples give another answer: the test tells the two apart.
+    q = np.column_stack([a["q_left"], a["q_right"]])
+    tau = np.column_stack([a["tau_applied_left"], a["tau_applied_right"]])
+    _, on_t_s = terrain_summaries(a["t_s"], q, tau, a["beta"], a["terrain"], loop_rate_hz(a["t_s"]))
+    assert abs(next(s for s in on_t_s if s.tag == "FW").negative_power_pct - want) > 1.0
+
+
 def test_the_analysis_reads_the_loop_rate_from_the_telemetry(tmp_path: Path) -> None:
     """A 1 000 Hz device's recording gives the terrains' times of a 500 Hz one (issue #18: the
     rate was assumed to be 500 Hz, which doubled every time of a faster device)."""
