@@ -10,6 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from ground_station.recording.reader import iter_messages
+from shared import protocol
+from shared.errors import NegdampError
 from tests.conftest import negdamp
 from tests.helpers.system import (
     Proc,
@@ -36,6 +39,24 @@ def _scored(tmp: Path) -> int:
     return sum(w["state"] == "scored" for w in windows(tmp / "g" / "windows.jsonl"))
 
 
+def _newer_command(tmp: Path, t_s: float) -> bool:
+    """The station's recording shows the device on a newer β command than the one in effect at
+    device time ``t_s`` (the first window's end): the next window is open — settling or
+    collecting, no longer waiting for its β — so the device lost now fails it."""
+    at_t, newest = None, -1
+    try:
+        for m in iter_messages(tmp / "g" / "recording.mcap"):  # the recorder flushes as it goes
+            if m.topic == "negdamp/exo1/telemetry":
+                b = protocol.TELEMETRY.decode(m.data)
+                for t, seq in zip(b.t_s, b.beta_cmd_seq, strict=True):
+                    if at_t is None and t >= t_s:
+                        at_t = seq
+                    newest = max(newest, seq)
+    except (OSError, NegdampError):  # not created, or its header not written yet
+        return False
+    return at_t is not None and newest > at_t
+
+
 def test_device_sigkill_station_marks_it_lost_within_1_s(tmp_path: Path) -> None:
     port = free_port()
     with processes() as procs:
@@ -46,8 +67,9 @@ def test_device_sigkill_station_marks_it_lost_within_1_s(tmp_path: Path) -> None
                       tmp_path / "device.log")  # fmt: skip
         procs.append(device)
         # Kill it while a window is open (the station has scored at least one before).
-        wait_for("a first window", lambda: windows(tmp_path / "g" / "windows.jsonl"), 40.0)
-        time.sleep(1.0)  # into the next window's collection (bounded, not a synchronisation)
+        first = wait_for("a first window", lambda: windows(tmp_path / "g" / "windows.jsonl"), 40.0)
+        t_end = float(first[0]["t_end_s"])  # type: ignore[arg-type]
+        wait_for("the next window's β taken up", lambda: _newer_command(tmp_path, t_end), 20.0, 0.2)
         t_kill = time.monotonic()
         device.kill9()
         lost = wait_for(

@@ -264,7 +264,7 @@ def test_a_slow_lossy_link_loses_nothing_and_tuning_goes_on(tmp_path: Path, link
             ground = Proc(
                 ["ground", "--connect", endpoint(proxy_port), "--zenoh-config", str(zenoh_config),
                  "--out", str(tmp_path / "g"), "--study-dir", str(tmp_path / "s"), "--rerun", "off",
-                 "--quiet"],
+                 "--status-every", "0.2"],
                 tmp_path / "ground.log",
             )  # fmt: skip
             procs.append(ground)
@@ -277,12 +277,19 @@ def test_a_slow_lossy_link_loses_nothing_and_tuning_goes_on(tmp_path: Path, link
                 0.2,
             )
             assert device.stop() == 0, device.output()
+            stopped_at = len(ground.output())
             floor.terminate()
             assert floor.wait(10) == 0
             # Its last batches may still be held in the proxy (a stall): the station's link ends
-            # only once they are delivered, then it has a moment to take them in.
+            # only once they are delivered (the stream's end follows its data). The station marks
+            # the device lost when that end reaches it, after everything ahead of it was taken in.
             wait_for("the proxy to deliver all", lambda: proxy.held_bytes() == 0 or None, 10.0)
-            time.sleep(0.5)
+            wait_for(
+                "the station to see the device gone",
+                lambda: "LOST" in ground.output()[stopped_at:] or None,
+                lease_s + 10.0,
+                0.1,
+            )
             assert ground.stop() == 0, ground.output()
     finally:
         proxy.close()

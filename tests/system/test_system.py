@@ -344,11 +344,15 @@ def test_ground_station_killed_device_falls_back_and_study_resumes(tmp_path: Pat
             t_fb = wait_for("the fallback β = β_min in telemetry", fallback_applied, 5.0)
             print(f"fallback β_min applied {t_fb - t_kill:.3f} s after the station's SIGKILL")
             assert t_fb - t_kill <= 1.5
-            time.sleep(2.0)  # bounded: let the outage show in the loop statistics
-            st = obs.last_status()
-            assert st is not None
+
+            # The outage in the loop statistics: a status 1 000 ticks (2 s) into it.
+            def in_outage(ticks: int) -> protocol.Status | None:
+                st = obs.last_status()
+                return st if st is not None and not st.link_ok and st.loop.ticks >= ticks else None
+
+            ticks0 = wait_for("a status showing the outage", lambda: in_outage(0), 5.0).loop.ticks
+            st = wait_for("2 s of the loop in the outage", lambda: in_outage(ticks0 + 1000), 10.0)
             assert st.fallback == "hold_then_min"
-            assert not st.link_ok
             assert abs(st.loop.rate_hz - 500.0) < 2.5
             # The loop kept its rate through the outage: no sequence gap, no tick missing.
             seqs = [b.seq for _, b in obs.batches]
