@@ -177,6 +177,8 @@ class DeviceCore:
         self._assisting = False
         self._watch_commands = False
         self._fixed = False
+        self.fault_reason: str | None = None
+        """The backend's reason for the latched fault (``Status.fault_reason``)."""
         self._refresh()
 
     # --- commands ---------------------------------------------------------------------------
@@ -238,6 +240,7 @@ class DeviceCore:
         if m is Mode.CLEAR_FAULT:
             if self.state is DeviceState.FAULT:
                 self.law = clear_fault(self.law)
+                self.fault_reason = None
                 self._set_state(DeviceState.IDLE, now, "fault cleared")
             return
         self.mode = m
@@ -248,6 +251,15 @@ class DeviceCore:
         if m is Mode.ADAPTIVE:
             self.last_cmd_t = self._cmd_since = now  # the command timeout counts from here
         self._refresh()
+
+    def _enter_fault(self, bits: int, now: float) -> None:
+        """FAULT, its event naming the controller's bits and the backend's reason, if it gives
+        one (:meth:`Backend.fault_cause`), which the status carries while the fault is latched."""
+        cause = self.backend.fault_cause()
+        if cause:
+            self.fault_reason = cause[: protocol.FAULT_REASON_CHARS]
+        why = f"controller fault bits {bits}" + (f": {cause}" if cause else "")
+        self._set_state(DeviceState.FAULT, now, why)
 
     def stop(self, now: float, why: str) -> None:
         """Stop assisting: always honoured; a fault stays a fault (already zero torque)."""
@@ -366,7 +378,7 @@ class DeviceCore:
         tau_left, tau_right, _, _, _, _, flags, fault = out
         self.backend.write(tau_left, tau_right)
         if fault and self.state is not DeviceState.FAULT:
-            self._set_state(DeviceState.FAULT, now, f"controller fault bits {fault}")
+            self._enter_fault(fault, now)
         if self.stop_at is not None and self.state is DeviceState.STOPPING:
             quiet = abs(tau_left) < 1e-6 and abs(tau_right) < 1e-6
             if quiet or now - self.stop_at > self.cfg.stop_ramp_s:
@@ -497,6 +509,7 @@ class DeviceCore:
             command_age_s=None if since is None else now - since,
             fallback=self.cfg.fallback.value if self.link_lost_at is not None else None,
             fault=self.law.fault,
+            fault_reason=self.fault_reason if self.law.fault else None,
         )
 
 

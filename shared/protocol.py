@@ -34,6 +34,8 @@ Count = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
 SmallInt = Annotated[int, msgspec.Meta(ge=-(2**31), le=2**31 - 1)]
 Id = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")]
 Text = Annotated[str, msgspec.Meta(max_length=2000)]
+FAULT_REASON_CHARS: Final = 200
+"""The longest ``Status.fault_reason`` (the device cuts a longer one to it)."""
 
 
 class _Msg(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -162,6 +164,11 @@ class Status(_Msg, frozen=True):
     """Epochs of the ground-station sessions whose liveliness token the device sees: the only
     epochs whose commands it accepts. A station missing its own here has its token denied (e.g.
     by access control) and says so."""
+    fault_reason: Annotated[str, msgspec.Meta(max_length=FAULT_REASON_CHARS)] | None = None
+    """While ``fault`` is latched: why, as the backend gave it on the faulting tick (the CAN servo
+    backend's ``no reply (motor 2)``, ``bus-off: …``, ``over-temperature (motor 1): 85 °C``;
+    docs/can-servo.md); None otherwise, or when the backend gave none (an encoder jump the
+    controller found, the simulator). Optional: a status without it reads as None."""
 
 
 class Event(_Msg, frozen=True):

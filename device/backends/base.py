@@ -59,6 +59,13 @@ class Backend(ABC):
         nothing here may block. The simulator prepares its next chunk of intent this way."""
         return
 
+    def fault_cause(self) -> str | None:
+        """Why the latest :meth:`read` returned ``encoder_ok=False``, in a few words (``no reply
+        (motor 2)``, ``bus-off: …``), when the backend knows; None otherwise (the default). The
+        device asks only on the tick it enters FAULT, and sends the answer in its status
+        (``Status.fault_reason``) and its state event."""
+        return None
+
     def truth_columns(self, first: int, count: int) -> protocol.Truth | None:
         """Ground truth of ticks ``first`` … ``first + count − 1``, where tick j is the one the
         j-th :meth:`write` (from 0) advanced; ``None`` for real hardware, or when those ticks are

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import re
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -26,7 +27,7 @@ from device.controller import Fault
 from device.memory_link import MemoryLink
 from device.rt import CpuLatencyRequest, set_realtime
 from device.runtime import DeviceCore, run_loop
-from device.timing import LoopTimer, MonotonicClock
+from device.timing import FakeClock, LoopTimer, MonotonicClock
 from shared import protocol
 from shared.config import DEFAULT_SUBJECT, CanServoConfig, DeviceConfig, default_course
 from shared.protocol import DeviceState
@@ -99,44 +100,58 @@ def _undo(s: EmulatedServos) -> None:
     s.temperature_c = [35, 35]
 
 
+def _status(core: DeviceCore) -> protocol.Status:
+    """The core's status as a remote reader decodes it."""
+    st = core.status(core.tick * DT, LoopTimer(DT, clock=FakeClock()), 0.0)
+    return protocol.STATUS.decode(protocol.STATUS.encode(st))
+
+
+_LATE = r"late reply \(motor {}\): \d+\.\d\d ms after its command"
+
+
 @pytest.mark.parametrize(
-    ("inject", "reason", "motor", "bits"),
+    ("inject", "cause", "bits"),
     [
-        (_silent, "no reply", 2, Fault.ENCODER),
-        (_late, "late reply", 1, Fault.ENCODER),
-        (_error_frame, "error frame", None, Fault.ENCODER),
-        (_bus_off, "bus-off", None, Fault.ENCODER),
-        (_hot, "over-temperature", 1, Fault.ENCODER),
-        (_jump, None, None, Fault.ENCODER_JUMP),
+        (_silent, re.escape("no reply (motor 2)"), Fault.ENCODER),
+        (_late, f"{_LATE.format(1)}; {_LATE.format(2)}", Fault.ENCODER),  # both replies late
+        (_error_frame, re.escape("error frame: error class 0x4"), Fault.ENCODER),
+        (_bus_off, re.escape("bus-off: error class 0x40"), Fault.ENCODER),
+        (_hot, re.escape("over-temperature (motor 1): 85 °C"), Fault.ENCODER),
+        (_jump, None, Fault.ENCODER_JUMP),  # the controller's own check: no backend reason
     ],
 )
 def test_a_fault_gives_zero_torque_within_one_tick_latched_until_cleared(
     rig: tuple[DeviceCore, CanServoBackend, EmulatedServos, MemoryLink],
     inject: Callable[[EmulatedServos], None],
-    reason: str | None,
-    motor: int | None,
+    cause: str | None,
     bits: Fault,
 ) -> None:
-    core, backend, servos, link = rig
+    core, _, servos, link = rig
     _walk_until_torque(core, servos)
+    assert _status(core).fault_reason is None
     inject(servos)
     _steps(core, 1)  # this tick's frames carry the fault's cause
     _steps(core, 1)  # its read sees it: the command it sends is zero
     assert servos._iq == [0, 0]
     assert core.state is DeviceState.FAULT
     assert core.law.fault & bits
-    if reason is not None:
-        assert (reason, motor) in [(f.reason, f.motor_id) for f in backend.faults]
+    # The reason leaves the process: in the state event and, while latched, the status.
+    events = [m.message for k, m in link.messages if k == "events"]  # type: ignore[attr-defined]
+    head = f"assisting → fault: controller fault bits {core.law.fault}"
+    want = re.escape(head) + ("" if cause is None else f": {cause}")
+    assert re.fullmatch(want, events[-1]), (events[-1], want)
+    reason = _status(core).fault_reason
+    assert reason is None if cause is None else re.fullmatch(cause, reason or ""), reason
     _undo(servos)
     _steps(core, 50)  # the cause gone, the fault stays latched: zero torque
     assert core.state is DeviceState.FAULT
     assert servos._iq == [0, 0]
+    assert _status(core).fault_reason == reason  # the first cause, kept while latched
     _clear(core, link, 1)
     _steps(core, 2)
     assert core.state is not DeviceState.FAULT
     assert core.law.fault == 0
-    events = [m.message for k, m in link.messages if k == "events"]  # type: ignore[attr-defined]
-    assert any("fault" in e for e in events)
+    assert _status(core).fault_reason is None
 
 
 def test_a_dropped_reply_is_counted_and_faults(

@@ -9,7 +9,8 @@ that tick's sample ``encoder_ok=False``: the controller's ``ENCODER`` fault, zer
 tick on, latched until ``clear_fault`` (docs/architecture.md#safety). An encoder jump shows as a
 jump of the joint angle, which the controller's own jump check latches (``ENCODER_JUMP``).
 What went wrong, per motor, is kept in :attr:`CanServoBackend.faults` and counted in
-:attr:`CanServoBackend.counts`.
+:attr:`CanServoBackend.counts`; the device sends the faulting tick's reasons
+(:meth:`CanServoBackend.fault_cause`) in its status and events.
 """
 
 from __future__ import annotations
@@ -298,11 +299,13 @@ class CanServoBackend(Backend):
     @property
     def fault_reason(self) -> str | None:
         """The latest fault, as ``reason (motor n): detail``; None before any."""
-        if not self.faults:
-            return None
-        f = self.faults[-1]
-        who = f" (motor {f.motor_id})" if f.motor_id is not None else ""
-        return f"{f.reason}{who}" + (f": {f.detail}" if f.detail else "")
+        return _describe(self.faults[-1]) if self.faults else None
+
+    def fault_cause(self) -> str | None:
+        """The latest read's faults (this tick's), each as :attr:`fault_reason` gives one, in the
+        order found, ``; ``-separated; None when it had none."""
+        tick = self.tick
+        return "; ".join(_describe(f) for f in self.faults if f.tick == tick) or None
 
     def metadata(self) -> BackendInfo:
         c = self.cfg
@@ -333,3 +336,9 @@ class CanServoBackend(Backend):
 
     def truth_columns(self, first: int, count: int) -> wire.Truth | None:
         return None if self._truth is None else self._truth(first, count)
+
+
+def _describe(f: CanFault) -> str:
+    """``reason (motor n): detail``, the motor and the detail where there are."""
+    who = f" (motor {f.motor_id})" if f.motor_id is not None else ""
+    return f"{f.reason}{who}" + (f": {f.detail}" if f.detail else "")
