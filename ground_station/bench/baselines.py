@@ -23,13 +23,24 @@ import numpy.typing as npt
 from device.timing import Clock, TickRecorder, TimingStats
 
 __all__ = [
+    "LATE_PCT_MAX",
+    "LATE_RATIO_MAX",
     "CyclictestError",
     "CyclictestResult",
     "late_ratio",
+    "late_ratio_to",
     "naive_sleep_loop",
     "parse_cyclictest",
     "run_cyclictest",
 ]
+
+
+LATE_PCT_MAX = 0.5
+"""The bench's late-tick criterion (:mod:`ground_station.bench.system`): at most this % of the
+device loop's ticks more than 1 ms late, …"""
+LATE_RATIO_MAX = 5.0
+"""… and at most this many times a baseline's fraction measured in the same run (cyclictest's,
+there; :func:`late_ratio_to`)."""
 
 
 def naive_sleep_loop(
@@ -196,18 +207,26 @@ def run_cyclictest(
 
 
 def late_ratio(device_late_pct: float, cyc: CyclictestResult | None) -> tuple[float | None, str]:
-    """The device's late-tick fraction over cyclictest's, and a note for the baseline's label.
-
-    When cyclictest saw no late wake-up, 5× its fraction is 0: the ratio is then at least the
-    device's fraction over one wake-up in that run, and that lower bound is what is reported (so
-    a device with late ticks fails the ≤ 5× target there). None without cyclictest, or when
-    neither was late."""
+    """The device's late-tick fraction over cyclictest's, and a note for the baseline's label
+    (:func:`late_ratio_to`); None without cyclictest."""
     if cyc is None:
         return None, ""
-    cyc_late = 100.0 * cyc.late_fraction
-    if cyc_late > 0.0:
-        return device_late_pct / cyc_late, ""
+    return late_ratio_to(device_late_pct, cyc.late_fraction, cyc.samples)
+
+
+def late_ratio_to(
+    device_late_pct: float, base_late_fraction: float, base_samples: int
+) -> tuple[float | None, str]:
+    """The device's late-tick fraction (%) over a baseline's (a fraction of ``base_samples``),
+    and a note for the baseline's label.
+
+    When the baseline saw no late wake-up, 5× its fraction is 0: the ratio is then at least the
+    device's fraction over one wake-up in that run, and that lower bound is what is reported (so
+    a device with late ticks fails the ≤ 5× target there). None when neither was late."""
+    base_late = 100.0 * base_late_fraction
+    if base_late > 0.0:
+        return device_late_pct / base_late, ""
     if device_late_pct <= 0.0:
         return None, ""
-    bound = device_late_pct / (100.0 / max(1, cyc.samples))
-    return bound, f", 0 of {cyc.samples} late: ratio ≥ {bound:.1f}"
+    bound = device_late_pct / (100.0 / max(1, base_samples))
+    return bound, f", 0 of {base_samples} late: ratio ≥ {bound:.1f}"

@@ -15,6 +15,8 @@ from device.rt import REALTIME_PRIORITY, CpuLatencyRequest
 from device.runtime import DeviceCore
 from device.timing import MonotonicClock, TimingStats
 from ground_station.bench.baselines import (
+    LATE_PCT_MAX,
+    LATE_RATIO_MAX,
     CyclictestResult,
     late_ratio,
     naive_sleep_loop,
@@ -114,8 +116,11 @@ def _timing(
             floor,
             cyc_late,
             ratio=ratio,
-            target=f"≤ 0.5 % and ≤ 5× cyclictest; naive loop {naive_late:.2f} %",
-            ok=dev_late <= 0.5 and (ratio is None or ratio <= 5.0),
+            target=(
+                f"≤ {LATE_PCT_MAX:g} % and ≤ {LATE_RATIO_MAX:g}× cyclictest; "
+                f"naive loop {naive_late:.2f} %"
+            ),
+            ok=dev_late <= LATE_PCT_MAX and (ratio is None or ratio <= LATE_RATIO_MAX),
         ),
         result(
             "max lateness (demo)",

@@ -1,6 +1,7 @@
 """The CAN servo backend against emulated servos on python-can's virtual bus
-(docs/can-servo.md): start-up checks, faults, shutdown, selection by name, and one 20 s run of the
-500 Hz loop accounting for every frame."""
+(docs/can-servo.md): start-up checks, faults and their reasons on the wire, shutdown, selection by
+name, one 20 s run of the 500 Hz loop accounting for every frame (beside the sim backend's, for the
+bench's late-tick criterion), and `negdamp device` over the emulated servos on loopback Zenoh."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import re
 import sys
 import threading
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import can
 import numpy as np
@@ -27,12 +29,20 @@ from device.controller import Fault
 from device.memory_link import MemoryLink
 from device.rt import CpuLatencyRequest, set_realtime
 from device.runtime import DeviceCore, run_loop
-from device.timing import FakeClock, LoopTimer, MonotonicClock
+from device.timing import FakeClock, LoopTimer, MonotonicClock, TimingStats
+from ground_station.bench.baselines import LATE_RATIO_MAX, late_ratio_to
 from shared import protocol
 from shared.config import DEFAULT_SUBJECT, CanServoConfig, DeviceConfig, default_course
 from shared.protocol import DeviceState
 from tests.conftest import negdamp
-from tests.helpers.system import helper_process
+from tests.helpers.system import (
+    Observer,
+    Proc,
+    endpoint,
+    free_port,
+    processes,
+    wait_listening,
+)
 
 DT = 0.002
 _names = itertools.count()
@@ -239,35 +249,47 @@ def test_the_device_command_selects_the_backend_and_refuses_a_silent_bus() -> No
 
 
 @pytest.fixture(scope="module")
-def run20(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
-    """20 s of the live loop (real clock, 500 Hz) stepping two devices on one timer: one over
-    the emulated CAN servos, one over the simulator (the bench's comparison, same run), and an
-    empty loop in a process of its own over the same seconds (the machine's floor)."""
-    tmp = tmp_path_factory.mktemp("run20")
-    with helper_process(
-        "floor_loop", ["--out", str(tmp / "floor.json"), "--max-seconds", "60"], tmp / "floor.log"
-    ) as floor:
-        out = _run20()
-        floor.terminate()
-        assert floor.wait(10) == 0
-    out["floor_late"] = json.loads((tmp / "floor.json").read_text())["late_fraction"]
-    return out
-
-
-def _run20() -> dict[str, object]:
-    sys_interval = sys.getswitchinterval()
-    sys.setswitchinterval(0.0005)  # as `negdamp device` does
+def run20() -> dict[str, object]:
+    """20 s of the live loop (real clock, 500 Hz) stepping a device over the emulated CAN servos,
+    and 20 s stepping one over the simulator, the bench's comparison in the same run: one after
+    the other, each run on a timer of its own (neither's ticks wait on the other's), the sim's
+    10 s before the CAN run and 10 s after, so that a load on the host that drifts over the 40 s
+    falls on both alike."""
     backend, servos = open_emulated(
         CanServoConfig(), loop_hz=500.0, subject=DEFAULT_SUBJECT, course=default_course()
     )
     sim = SimBackend(DEFAULT_SUBJECT, default_course(), chunk_s=0.5, prefetch=True)
     clock = MonotonicClock()
-    links = [MemoryLink(), MemoryLink(keep=0)]
-    cores = [
-        DeviceCore(DeviceConfig(device_id=d, start_mode="fixed"), b, link, clock.now())
-        for d, b, link in zip(("can", "sim"), (backend, sim), links, strict=True)
-    ]
-    timer = LoopTimer(DT, clock=clock, before_spin=cores[0].warm)
+    link = MemoryLink()
+    core, sim_core = (
+        DeviceCore(DeviceConfig(device_id=d, start_mode="fixed"), b, lk, clock.now())
+        for d, b, lk in (("can", backend, link), ("sim", sim, MemoryLink(keep=0)))
+    )
+    try:
+        sim_timing = [_run(sim_core, clock, 10.0)]
+        timing = _run(core, clock, 20.0)
+        sim_timing.append(_run(sim_core, clock, 10.0))
+    finally:
+        backend.close()
+        sim.close()
+    return {
+        "core": core,
+        "backend": backend,
+        "servos": servos,
+        "timing": timing,
+        "link": link,
+        "sim_core": sim_core,
+        "sim_timing": sim_timing,
+    }
+
+
+def _run(core: DeviceCore, clock: MonotonicClock, seconds: float) -> TimingStats:
+    """``seconds`` more of ``run_loop`` over ``core`` on a thread and a timer of their own, as
+    `negdamp device` runs it; the timer's figures."""
+    sys_interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)  # as `negdamp device` does
+    timer = LoopTimer(DT, clock=clock, before_spin=core.warm)
+    until_s = core.tick * DT + seconds  # run_loop counts the core's ticks from its first
     stop = threading.Event()
     failed: list[BaseException] = []
 
@@ -275,29 +297,27 @@ def _run20() -> dict[str, object]:
         set_realtime()  # permitted (each says why not, otherwise; the run goes on without)
         try:
             with CpuLatencyRequest(0):
-                run_loop(cores, timer, clock, duration_s=20.0, should_stop=stop)
+                run_loop([core], timer, clock, duration_s=until_s, should_stop=stop)
         except BaseException as exc:  # re-raised on the test's thread
             failed.append(exc)
 
-    thread = threading.Thread(target=loop, name="loop-20s")
+    thread = threading.Thread(target=loop, name=f"loop-{core.cfg.device_id}")
     try:
         thread.start()
-        thread.join(timeout=60.0)
+        thread.join(timeout=3.0 * seconds)
         stop.set()
         thread.join(timeout=5.0)
         if failed:
             raise failed[0]
-        assert not thread.is_alive(), "the 20 s loop did not end"
+        assert not thread.is_alive(), f"the loop over {core.cfg.device_id} did not end"
     finally:
         sys.setswitchinterval(sys_interval)
-        backend.close()
-        sim.close()
-    return {"cores": cores, "backend": backend, "servos": servos, "timer": timer, "link": links[0]}
+    return timer.stats()
 
 
 @pytest.mark.slow
 def test_20_s_at_500_hz_every_frame_accounted_for(run20: dict[str, object]) -> None:
-    core, _ = run20["cores"]  # type: ignore[misc]
+    core: DeviceCore = run20["core"]  # type: ignore[assignment]
     backend: CanServoBackend = run20["backend"]  # type: ignore[assignment]
     servos: EmulatedServos = run20["servos"]  # type: ignore[assignment]
     assert core.tick == 10_000
@@ -321,16 +341,30 @@ def test_20_s_at_500_hz_every_frame_accounted_for(run20: dict[str, object]) -> N
 def test_20_s_late_ticks_within_the_bench_criterion_beside_the_sim(
     run20: dict[str, object],
 ) -> None:
-    can_core, sim_core = run20["cores"]  # type: ignore[misc]
-    timer: LoopTimer = run20["timer"]  # type: ignore[assignment]
-    st = timer.stats()
-    # docs/benchmarks.md: ticks more than 1 ms late ≤ 0.5 %, for both devices' ticks together —
-    # or, when the host is busy (other tests beside, the VM's host taking the vCPUs), no more than
-    # 5× an empty loop's over the same seconds (tests/helpers/floor_loop.py), as the fault tests.
-    floor = float(run20["floor_late"])  # type: ignore[arg-type]
-    assert st.late_fraction <= max(0.005, 5.0 * floor), (st, floor)
-    can_p50, sim_p50 = can_core.run_work_us(50), sim_core.run_work_us(50)
-    print(f"per-tick work p50: CAN {can_p50:.1f} µs, sim {sim_p50:.1f} µs; late {st.late_ticks}")
+    can_core: DeviceCore = run20["core"]  # type: ignore[assignment]
+    sim_core: DeviceCore = run20["sim_core"]  # type: ignore[assignment]
+    can: TimingStats = run20["timing"]  # type: ignore[assignment]
+    sim_runs: list[TimingStats] = run20["sim_timing"]  # type: ignore[assignment]
+    sim_ticks = sum(s.ticks for s in sim_runs)
+    sim_late = sum(s.late_ticks for s in sim_runs)
+    assert can.ticks == sim_ticks == 10_000
+    # `negdamp bench`'s late-tick criterion (ground_station/bench/system.py): ticks more than 1 ms
+    # late at most LATE_RATIO_MAX × a baseline's in the same run, the ratio computed as the bench
+    # does (late_ratio_to: a baseline with none late counts as one). The baseline here is the sim
+    # backend's 20 s, its 10 s before the CAN run and its 10 s after.
+    can_pct, sim_pct = 100.0 * can.late_fraction, 100.0 * sim_late / sim_ticks
+    ratio, note = late_ratio_to(can_pct, sim_late / sim_ticks, sim_ticks)
+    print(
+        f"ticks > 1 ms late: CAN {can.late_ticks} ({can_pct:.3f} %), sim {sim_late} "
+        f"({sim_pct:.3f} %); per-tick work p50: CAN {can_core.run_work_us(50):.1f} µs, "
+        f"sim {sim_core.run_work_us(50):.1f} µs"
+    )
+    assert ratio is None or ratio <= LATE_RATIO_MAX, (
+        f"the bench's criterion (ticks > 1 ms late ≤ {LATE_RATIO_MAX:g}× the baseline's) against "
+        f"the sim backend in the same run: CAN {can.late_ticks} of {can.ticks} late "
+        f"({can_pct:.3f} %), sim {sim_late} of {sim_ticks} ({sim_pct:.3f} %): "
+        f"{ratio:.1f}×{note}"
+    )
     # The CAN tick's own work stays well inside the 2 ms period.
     assert can_core.run_work_us(99) < 1000.0
 
@@ -349,7 +383,44 @@ def test_20_s_measured_torque_follows_the_command(run20: dict[str, object]) -> N
     assert np.sqrt(np.mean((c - g) ** 2)) < 0.3 * np.sqrt(np.mean(c**2))
 
 
-def test_the_demo_runs_one_device_over_emulated_servos_and_refuses_a_fleet() -> None:
+def test_the_demo_refuses_a_fleet_over_emulated_servos() -> None:
     r = negdamp("demo", "--backend", "can-servo-emulated", "--devices", "2", "--no-truth")
     assert r.returncode == 2
     assert "--backend can-servo-emulated runs one device, not --devices 2" in r.stderr
+
+
+@pytest.mark.slow
+def test_the_device_over_emulated_servos_publishes_telemetry_whose_torque_follows_the_command(
+    tmp_path: Path,
+) -> None:
+    # `negdamp device --backend can-servo-emulated` in its own process, over Zenoh on loopback:
+    # its telemetry arrives, from that backend, and the torque the servos report follows the
+    # torque commanded (as the 20 s in-process run checks, here through the whole device).
+    port = free_port()
+    summary = tmp_path / "device.json"
+    args = ["device", "--backend", "can-servo-emulated", "--mode", "fixed",
+            "--listen", endpoint(port), "--duration", "8", "--summary", str(summary)]  # fmt: skip
+    with processes() as procs:
+        device = Proc(args, tmp_path / "device.log")
+        procs.append(device)
+        wait_listening(port)
+        obs = Observer(endpoint(port))
+        try:
+            device.p.wait(60)
+            obs.pump()
+        finally:
+            obs.close()
+    assert device.p.returncode == 0, device.output()
+    assert {st.backend for _, st in obs.statuses} == {"can-servo-emulated"}, device.output()
+    states = {st.state for _, st in obs.statuses}
+    assert "assisting" in states
+    assert states <= {"assisting", "stopping", "idle"}, states  # no fault
+    assert json.loads(summary.read_text())["ticks"] >= 4000  # 8 s at 500 Hz, then the stop's
+    batches = [b for _, b in obs.batches]
+    assert sum(len(b) for b in batches) >= 2500  # ≥ 5 s of the 8 s: the observer joins late
+    # Tick k's sample answers tick k−1's command: pairs within each batch.
+    c = np.concatenate([b.tau_cmd_left[:-1] + b.tau_cmd_right[:-1] for b in batches])
+    g = np.concatenate([b.tau_applied_left[1:] + b.tau_applied_right[1:] for b in batches])
+    assert np.sqrt(np.mean(c**2)) > 0.5  # the device did assist
+    assert np.corrcoef(c, g)[0, 1] > 0.95
+    assert np.sqrt(np.mean((c - g) ** 2)) < 0.3 * np.sqrt(np.mean(c**2))
