@@ -13,6 +13,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import jsonschema
 import pytest
 import zenoh
 from mcap.reader import make_reader
@@ -102,11 +103,14 @@ def hostile_recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, C
 
 
 def _validate(path: Path) -> tuple[Counter[str], Counter[tuple[str, str]], int]:
-    """An MCAP reader's check: CRCs, each channel's schema ours, every message decoding with
-    its channel's struct. (quarantined by key, quarantined by (key, reason), good messages)."""
+    """An MCAP reader's check: CRCs, each channel's schema ours, every message valid against its
+    channel's JSON Schema by an independent validator (the ``jsonschema`` package, not msgspec)
+    and decoding with its channel's struct. (quarantined by key, quarantined by (key, reason),
+    good messages)."""
     by_key: Counter[str] = Counter()
     by_reason: Counter[tuple[str, str]] = Counter()
     good = 0
+    validators: dict[int, jsonschema.protocols.Validator] = {}
     with path.open("rb") as f:
         reader = make_reader(f, validate_crcs=True)
         summary = reader.get_summary()
@@ -114,6 +118,13 @@ def _validate(path: Path) -> tuple[Counter[str], Counter[tuple[str, str]], int]:
         for schema, channel, msg in reader.iter_messages():
             assert schema is not None
             assert schema.encoding == "jsonschema"
+            assert channel.message_encoding == "json"
+            if schema.id not in validators:
+                document = json.loads(schema.data)
+                cls = jsonschema.validators.validator_for(document)
+                cls.check_schema(document)  # the schema itself is a valid JSON Schema
+                validators[schema.id] = cls(document)
+            validators[schema.id].validate(json.loads(msg.data))
             if channel.topic == quarantine.TOPIC:
                 assert schema.name == quarantine.SCHEMA_NAME
                 assert json.loads(schema.data) == json.loads(quarantine.schema_json())
