@@ -550,7 +550,7 @@ class StationCore:
                 i += k
                 if w.full(tcfg, fs):
                     t = b.t_s[i - 1]
-                    self._score(tr, fs, t, b.t_mono_s - (b.t_s[-1] - t))
+                    self._score(tr, fs, t, _device_time(b, t))
                 continue
             j, i = i, i + 1
             t = b.t_s[j]
@@ -570,9 +570,7 @@ class StationCore:
                 None if terrain is None else terrain[j],
             )
             if ev is Feed.APPLIED:
-                # The sample's own time on the device's monotonic clock (the batch was made at
-                # its last sample): comparable with ours on one host only.
-                applied_at = b.t_mono_s - (b.t_s[-1] - t)
+                applied_at = _device_time(b, t)
                 if w.follows_window:
                     tr.round_trips_s.append(now - w.origin)
                     tr.apply_delays_s.append(applied_at - w.origin)
@@ -584,7 +582,7 @@ class StationCore:
                 return
             elif ev is Feed.FULL:
                 assert fs is not None  # a window is full only at a known rate
-                self._score(tr, fs, t, b.t_mono_s - (b.t_s[-1] - t))
+                self._score(tr, fs, t, _device_time(b, t))
 
     @staticmethod
     def _seen_applied(tr: DeviceTrack, cmd_seq: int, applied_at: float, now: float) -> None:
@@ -705,3 +703,9 @@ class StationCore:
         for tr in self.tracks.values():
             if tr.tuner is not None:
                 tr.tuner.close()
+
+
+def _device_time(b: protocol.TelemetryBatch, t: float) -> float:
+    """The time of the batch's sample at ``t`` on the device's monotonic clock (the batch was made
+    at its last sample): comparable with the station's on one host only."""
+    return b.t_mono_s - (b.t_s[-1] - t)
