@@ -176,7 +176,7 @@ def advanced_subscriber(session: zenoh.Session, key: str, handler: Any) -> Any:
 
 NO_PEER_AFTER_S = 3.0
 """How long a session may be alone before :func:`warn_if_alone` says so: a peer on loopback
-connects within ~0.5 s (STACK.md), and the warning must come within 5 s (issue #17)."""
+connects within ~0.5 s here, and the warning must come within 5 s (issue #17)."""
 
 
 def warn_if_alone(

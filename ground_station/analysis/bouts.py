@@ -61,7 +61,7 @@ def loop_rate_hz(t: F64) -> float:
 def tick_grid(tick: NDArray[np.integer], t_s: F64) -> F64:
     """The samples' times on the device's tick grid: the first sample's device time plus tick
     index × period. ``t_s`` is when each tick actually ran, late by the host's jitter (up to
-    ~20 ms here, STACK.md); differentiating against it turns that jitter into velocity noise,
+    ~20 ms here); differentiating against it turns that jitter into velocity noise,
     while the controller's samples are one period apart by construction (issue #17). A missing
     batch leaves a gap on the grid, as it should."""
     if t_s.size < 2:

@@ -55,7 +55,7 @@ def bench_recording(repeats: int) -> list[BenchResult]:
             target="≤ 3 %",
             ok=cpu_pct <= 3.0,
         ),
-        result("recording size", mb_min, "MB/min", target="(zstd, 16 KiB chunks)"),
+        result("recording size", mb_min, "MB/min", target="(zstd, a chunk every 0.5 s)"),
         result(
             "10-min recording into analyze, report included (issue #19)",
             analyze_s,

@@ -5,10 +5,13 @@ Foxglove and the ``mcap`` CLI read them. log time = when we received it, publish
 sender's monotonic time (``t_mono_s``). Session metadata (devices, subject, configuration,
 software version) is MCAP metadata.
 
-Crash safety: 16 KiB chunks (at 500 Hz telemetry a chunk closes about every 0.1 s) and the file
-flushed to the kernel every ``flush_interval_s``, so a SIGKILL loses well under a second; the
-default 1 MiB chunks lose everything (STACK.md). ``negdamp recover`` turns what a crash left into
-an indexed file.
+Crash safety: the chunk in progress is closed and the file flushed to the kernel every
+:data:`FLUSH_INTERVAL_S` (and when the traffic pauses), so a SIGKILL loses at most that much; a
+chunk left open until it fills (the mcap library's default 1 MiB) loses everything.
+Closing chunks by time rather than by a small size also bounds what the writer keeps in memory
+until the file closes: one chunk-index entry per chunk, two a second instead of the ~10 a second
+of 16 KiB chunks (docs/benchmarks.md, "Station memory"). ``negdamp recover`` turns what a crash
+left into an indexed file.
 
 Hostile or broken traffic: a message that does not decode with its key's codec goes to the
 quarantine channel (``quarantine``), so every other channel holds only messages valid against its
@@ -42,11 +45,19 @@ from shared.transport import CachedHeads, advanced_subscriber
 
 log = logging.getLogger("negdamp.recorder")
 
-CHUNK_BYTES = 16 * 1024
+CHUNK_BYTES = 1024 * 1024
+"""A chunk's cap (uncompressed); chunks close by time first (:data:`FLUSH_INTERVAL_S`: ~80 KiB of
+500 Hz telemetry), by size only in a burst such as a cache recovery."""
 FLUSH_INTERVAL_S = 0.5
 VERSION = "0.1.0"
 
 _RECOVERED = ("/telemetry", "/events")
+POLL_S = 0.1
+"""How long the writer thread sleeps when its queue is empty. Each wake-up finds the processor's
+caches cold, so messages written in batches of a tenth of a second cost far less than one at a
+time: at 0.01 s the recorder process took 4.1–4.2 % of a core beside a 500 Hz device, at 0.1 s
+2.8–3.0 % (its writer thread 2.3–2.4 → 1.05–1.1 %; docs/benchmarks.md, "Recording"). The file is
+flushed every :data:`FLUSH_INTERVAL_S` all the same."""
 SEEN_WINDOW = 4096
 QUEUE_SAMPLES = 200_000
 """Bound on what waits to be written (about a minute of everything); beyond it the oldest go."""
@@ -80,6 +91,7 @@ class McapSink:
         self._w = Writer(self._f, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._w.start(profile="", library=f"negdamp {VERSION}")
         self._w.add_metadata("session", metadata)
+        self._w.flush()  # an MCAP file from the start, header and metadata on disk
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.messages = 0
@@ -144,11 +156,17 @@ class McapSink:
             sequence=self.messages,
         )
         self.messages += 1
+        self.flush_due()
+        return bad is None
+
+    def flush_due(self) -> None:
+        """Close the chunk in progress and hand the file to the kernel if
+        :data:`FLUSH_INTERVAL_S` has passed since the last time (a chunk with no messages is
+        not written)."""
         now = self._clock()
         if now - self._last_flush >= FLUSH_INTERVAL_S:
-            self._f.flush()
+            self._w.flush()
             self._last_flush = now
-        return bad is None
 
     def close(self) -> None:
         self._w.finish()
@@ -273,6 +291,14 @@ class Recorder:
             self.error = f"recording to {self.sink.path} stopped: {exc.strerror or exc}"
             log.error("%s", self.error)
 
+    def _flush_due(self) -> None:
+        if self.error is None:
+            try:
+                self.sink.flush_due()
+            except OSError as exc:
+                self.error = f"recording to {self.sink.path} stopped: {exc.strerror or exc}"
+                log.error("%s", self.error)
+
     def _run(self) -> None:
         q = self._queue
         while True:
@@ -280,7 +306,8 @@ class Recorder:
             if not q:
                 if stopping:
                     return
-                time.sleep(0.01)  # 100 wake-ups a second
+                self._flush_due()  # what came before a pause reaches the disk too
+                time.sleep(POLL_S)
                 continue
             while q:
                 self._write(*q.popleft())

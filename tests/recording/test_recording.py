@@ -24,7 +24,7 @@ def _write_session(
     path: Path, seconds: float = 40.0, loop_hz: float = 500.0, jitter_s: float = 0.0
 ) -> int:
     """A recording of a simulated run, written with the recorder's own sink; ``jitter_s``: each
-    tick's device time late by up to that much (a host's wake-up jitter, STACK.md), the samples
+    tick's device time late by up to that much (a host's wake-up jitter), the samples
     themselves taken on the tick grid as the device's are."""
     subject = SubjectConfig(subject_id="r", height_m=1.73, mass_kg=65.8)
     controller = ControllerConfig(loop_hz=loop_hz)

@@ -599,7 +599,7 @@ def test_replay_to_zenoh_keeps_the_recorded_timing(
     assert len(recorded) > 200
     # Replay it at speed 1 to a listening receiver, three times, and compare inter-message timing.
     # Both ends on Zenoh's low-latency unicast transport (deploy/zenoh/lowlatency.json5): the
-    # default transport's own loopback p99 is 2–4 ms on this VM (STACK.md). The receiver is a
+    # default transport's own loopback p99 is 2–4 ms on this VM. The receiver is a
     # small process of its own under SCHED_FIFO (tests/stamp_receiver.py): stamping inside this
     # process, under the ordinary scheduler, measured its own stalls (p99 3.5 ms with two CPU hogs
     # beside it, against 0.6 ms for the same replay stamped by the receiver process).
