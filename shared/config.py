@@ -219,6 +219,14 @@ class TunerStrategy(StrEnum):
     FIXED = "fixed"
 
 
+class TunerAnchor(StrEnum):
+    """The centre of the ``forget``/``context`` trust region (docs/tuner.md)."""
+
+    MODEL = "model"
+    LAST = "last"
+    DIFFERENCED = "differenced"
+
+
 class TunerConfig(_Config, frozen=True):
     """The ground station's β optimizer (paper §II-B)."""
 
@@ -246,6 +254,19 @@ class TunerConfig(_Config, frozen=True):
     """``forget``/``context``: how many past windows the proposal is drawn from."""
     max_step: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] | None = 0.1
     """``forget``/``context``: β moves at most this much from one window to the next."""
+    anchor: TunerAnchor = TunerAnchor.DIFFERENCED
+    """``forget``/``context``: the trust region's centre: ``differenced``, the best of a quadratic
+    fitted to f's changes between consecutive windows of one gait (terrains' different levels of f
+    cancel); ``model``, of a quadratic fitted to f itself; ``last``, the previous window's β."""
+    warm_start: Annotated[
+        tuple[Annotated[float, msgspec.Meta(ge=0.0, le=10.0)], ...],
+        msgspec.Meta(min_length=1, max_length=10),
+    ] = (1.3, 1.2, 1.4)
+    """``warm``/``forget``/``context``: the β of a session's first windows, before any proposal
+    (each clipped to [beta_min, beta_max]). The default starts in the lower middle of the range and
+    probes ±0.1 around it: on simulated people the best β lies between 1.0 and 1.9 for most
+    (docs/simulator.md), and each window spent at a bound costs the person (docs/tuner.md). The
+    paper's treadmill β and the bounds, ``[2.3, 1.0, 2.5]``, was the default before."""
     fixed_beta: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 2.3
     """``fixed``: the β of every window (the paper's treadmill β)."""
     context_radius: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] | None = None

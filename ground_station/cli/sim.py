@@ -24,6 +24,7 @@ VARIANT_NAMES = (
     "warm",
     "forget",
     "context",
+    "context-model",
     "context-r2",
     "context-r3",
     "context-diff",

@@ -36,6 +36,7 @@ import statistics
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Final
 
 import msgspec
 import numpy as np
@@ -55,6 +56,7 @@ from shared.config import (
     StationConfig,
     SubjectConfig,
     Terrain,
+    TunerAnchor,
     TunerConfig,
     TunerStrategy,
 )
@@ -83,13 +85,17 @@ class Variant(msgspec.Struct, frozen=True, kw_only=True):
     """TPE's expected-improvement candidates per proposal (more: greedier, steadier)."""
     max_step: float | None = None
     """Trust region: β moves at most this much from one window to the next."""
-    anchor: str = "model"
+    anchor: str = TunerConfig().anchor
+    warm_start: tuple[float, ...] = TunerConfig().warm_start
     context_radius: float | None = None
     """``context``: neighbours only within this gait distance, else a wider search."""
     min_neighbours: int = TunerConfig().min_neighbours
     wide_step: float = TunerConfig().wide_step
     description: str = ""
 
+
+PAPER_WARM_START: Final = (2.3, 1.0, 2.5)
+"""The start-up of ``warm`` and of the earlier defaults: the paper's treadmill β, then bounds."""
 
 VARIANTS: dict[str, Variant] = {
     v.name: v
@@ -102,6 +108,7 @@ VARIANTS: dict[str, Variant] = {
         Variant(
             name="warm",
             strategy="warm",
+            warm_start=PAPER_WARM_START,
             description="all history, start-up β = 2.3, β_min, β_max, then TPE",
         ),
         Variant(
@@ -109,15 +116,28 @@ VARIANTS: dict[str, Variant] = {
             strategy="forget",
             history=40,
             max_step=0.2,
-            description="warm start, TPE over the last 40 windows, ±0.2 of their fitted best",
+            anchor="model",
+            warm_start=PAPER_WARM_START,
+            description="start 2.3, 1.0, 2.5; TPE over the last 40 windows, ±0.2 of their "
+            "fitted best",
         ),
         Variant(
             name="context",
             strategy="context",
             history=TunerConfig().history,
             max_step=TunerConfig().max_step,
-            description="the default: warm start, TPE over the 80 windows of the nearest gait "
-            "context, ±0.1 of their fitted best",
+            description="the default: start 1.3, 1.2, 1.4; TPE over the 80 windows of the "
+            "nearest gait context, ±0.1 of the best of f's changes between them",
+        ),
+        Variant(
+            name="context-model",
+            strategy="context",
+            history=TunerConfig().history,
+            max_step=TunerConfig().max_step,
+            anchor="model",
+            warm_start=PAPER_WARM_START,
+            description="the default before: start 2.3, 1.0, 2.5; ±0.1 of the best of a "
+            "quadratic fitted to f over the 80 windows of the nearest gait context",
         ),
         *(
             Variant(
@@ -126,8 +146,10 @@ VARIANTS: dict[str, Variant] = {
                 history=TunerConfig().history,
                 max_step=TunerConfig().max_step,
                 context_radius=radius,
-                description=f"context, neighbours within {radius:g} gait units (else ±0.5 around "
-                "them)",
+                anchor="model",
+                warm_start=PAPER_WARM_START,
+                description=f"context-model, neighbours within {radius:g} gait units (else ±0.5 "
+                "around them)",
             )
             for radius in (2.0, 3.0)
         ),
@@ -136,9 +158,9 @@ VARIANTS: dict[str, Variant] = {
             strategy="context",
             history=TunerConfig().history,
             max_step=TunerConfig().max_step,
-            anchor="differenced",
-            description="context, ±0.1 around the best of a quadratic fitted to f's changes "
-            "between consecutive windows of one gait (terrains' levels cancel)",
+            warm_start=PAPER_WARM_START,
+            description="the default's anchor, the paper's start: 2.3, 1.0, 2.5, then ±0.1 "
+            "around the best of f's changes between consecutive windows of one gait",
         ),
         Variant(name="random", strategy="paper", sampler="random", description="random search"),
         Variant(name="fixed", strategy="fixed", description="fixed β = 2.3 (paper's treadmill)"),
@@ -371,6 +393,8 @@ class _Run:
             context_radius=variant.context_radius,
             min_neighbours=variant.min_neighbours,
             wide_step=variant.wide_step,
+            anchor=TunerAnchor(variant.anchor),
+            warm_start=variant.warm_start,
         )
         return lambda device_id: Tuner(
             Path(self.tmp.name),
@@ -379,7 +403,6 @@ class _Run:
             search,
             sampler=variant.sampler,
             candidates=variant.candidates,
-            anchor=variant.anchor,
         )
 
     def terrain_at(self, t: float) -> int:

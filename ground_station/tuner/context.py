@@ -62,7 +62,11 @@ def model_best(chosen: list[FrozenTrial], beta_min: float, beta_max: float) -> f
 
 
 def differenced_best(
-    chosen: list[FrozenTrial], contexts: ContextIndex, beta_min: float, beta_max: float
+    chosen: list[FrozenTrial],
+    contexts: ContextIndex,
+    beta_min: float,
+    beta_max: float,
+    reach: float | None = None,
 ) -> float:
     """β maximizing q(β) = a·β² + b·β fitted to f's changes between consecutive windows.
 
@@ -70,11 +74,15 @@ def differenced_best(
     within :data:`SAME_GAIT`, f_n − f_(n−1) = q(β_n) − q(β_(n−1)) + noise: a terrain's (or the
     person's slowly drifting) level cancels, β's effect remains. Least squares over the pairs;
     a convex or flat fit puts the best at the bound its slope points to (the grid's argmax).
+    ``reach``: the fit is trusted only this far beyond the β its pairs ran (a line through
+    windows at 1.2–1.4 says nothing about 2.5), so the best is sought there and the anchor walks
+    outward at most ``reach`` a window; None: anywhere in [beta_min, beta_max].
     With fewer than :data:`MIN_PAIRS` pairs, or β spread under 0.05, the latest β."""
     latest = float(chosen[-1].params[PARAM])
     by_number = {t.number: t for t in chosen}
     rows: list[tuple[float, float]] = []
     changes: list[float] = []
+    ran: list[float] = []
     scale = np.asarray(CONTEXT_SCALE)
     for t in chosen:
         before = by_number.get(t.number - 1)
@@ -86,11 +94,15 @@ def differenced_best(
         b0, b1 = float(before.params[PARAM]), float(t.params[PARAM])
         rows.append((b1 * b1 - b0 * b0, b1 - b0))
         changes.append(value_of(t) - value_of(before))
+        ran += (b0, b1)
     spread = np.ptp([float(t.params[PARAM]) for t in chosen])
     if len(rows) < MIN_PAIRS or spread < 0.05:
         return latest
     (a, b), *_ = np.linalg.lstsq(np.asarray(rows), np.asarray(changes), rcond=None)
-    grid = np.linspace(beta_min, beta_max, 151)
+    lo, hi = beta_min, beta_max
+    if reach is not None:
+        lo, hi = max(lo, min(ran) - reach), min(hi, max(ran) + reach)
+    grid = np.linspace(lo, hi, 151)
     return float(grid[int(np.argmax(a * grid * grid + b * grid))])
 
 

@@ -43,7 +43,7 @@ Choices (documented here because they change behaviour):
 * The GP sampler needs torch and is not offered.
 
 Settings come from :class:`shared.config.TunerConfig` (β bounds, seed, start-up trials, strategy,
-history, trust region, fixed β); the sampler, TPE's candidates and the trust region's anchor,
+history, trust region and its anchor, warm start, fixed β); the sampler and TPE's candidates,
 which only the offline evaluation varies, are keyword arguments. The journal file and its repair
 are :mod:`ground_station.tuner.journal`; context selection and the trust region's anchor,
 :mod:`ground_station.tuner.context`.
@@ -54,8 +54,8 @@ from:
 
 * ``paper``: the paper's optimizer, one TPE study over all history (§II-B), Optuna's random
   start-up (``n_startup_trials``, 10) first.
-* ``warm``: the same, but the start-up is the three points β = 2.3 (the paper's treadmill β),
-  β_min and β_max, then TPE.
+* ``warm``: the same, but the start-up is ``warm_start`` (by default β = 1.3, 1.2, 1.4; the
+  paper's treadmill β and the bounds, 2.3, β_min, β_max, before), then TPE.
 * ``forget``: warm start, then TPE over only the last ``history`` complete windows (a scratch
   in-memory study): old terrains stop pulling, and the step cost stops growing.
 * ``context`` (the default): warm start, then TPE over the ``history`` complete windows whose
@@ -65,11 +65,12 @@ from:
   back. Contexts are kept in the journal (trial attribute).
 
   For both, the proposal is kept within ``max_step`` of an *anchor* (a trust region): by default
-  (``anchor="model"``) the β maximizing a quadratic least-squares fit of f(β) over the same
-  windows, so the search stays near what those windows say is best, and a known terrain's best
-  is reached in one move; ``anchor="last"`` is the previous window's β; ``anchor="differenced"``
-  fits the quadratic to f's changes between consecutive windows of one gait, so that terrains'
-  different levels of f cancel (:func:`~ground_station.tuner.context.differenced_best`).
+  (``anchor="differenced"``) the best of a quadratic fitted to f's changes between consecutive
+  windows of one gait, so that terrains' different levels of f cancel
+  (:func:`~ground_station.tuner.context.differenced_best`); ``anchor="model"`` the β maximizing
+  a quadratic least-squares fit of f(β) itself over the same windows (the default before: a
+  change of terrain while β moves misleads it, docs/tuner.md); ``anchor="last"`` is the previous
+  window's β.
 * ``fixed``: β = ``fixed_beta`` every window (the paper's treadmill condition, 2.3).
 
 Random search is ``strategy="paper", sampler="random"``. The proposal of ``forget`` and
@@ -134,8 +135,6 @@ ANCHORS: Final = ("model", "last", "differenced")
 """The trust region's centre: a quadratic fit of f(β), the previous β, or a quadratic fit of f's
 changes between consecutive windows (see the module docstring)."""
 STRATEGIES: Final = ("paper", "warm", "forget", "context", "fixed")
-WARM_START: Final = (2.3, None, None)
-"""β of the first trials of a warm start: the paper's treadmill β, then β_min and β_max."""
 SLIM_CACHE_PER_HISTORY: Final = 4
 """The slim trials cached (:meth:`Tuner._slim`) are at most this many times ``history``, then
 cleared (rebuilding one ask's costs ~1 ms). Each is ~1 KB, and a drifting trust region makes new
@@ -198,7 +197,7 @@ def _resume_seed(seed: int, n_existing_trials: int) -> int:
 
 
 def _check_settings(
-    device_id: str, user_id: str, c: TunerConfig, sampler: str, candidates: int, anchor: str
+    device_id: str, user_id: str, c: TunerConfig, sampler: str, candidates: int
 ) -> None:
     """Every setting checked before any I/O, each error naming its setting (a TunerConfig made
     in code, e.g. by ``msgspec.structs.replace``, is not validated by msgspec)."""
@@ -226,8 +225,11 @@ def _check_settings(
     step = c.max_step
     if step is not None and not (math.isfinite(step) and step > 0):
         raise ValueError(f"max_step must be a positive number or None, got {step!r}")
-    if anchor not in ANCHORS:
-        raise ValueError(f"anchor must be one of {', '.join(ANCHORS)}, got {anchor!r}")
+    if c.anchor not in ANCHORS:
+        raise ValueError(f"anchor must be one of {', '.join(ANCHORS)}, got {c.anchor!r}")
+    warm = c.warm_start
+    if not warm or not all(isinstance(b, numbers.Real) and math.isfinite(b) for b in warm):
+        raise ValueError(f"warm_start must be one or more finite β, got {warm!r}")
     _check_context(c)
 
 
@@ -273,14 +275,12 @@ class Tuner:
         *,
         sampler: str = "tpe",
         candidates: int = 24,
-        anchor: str = "model",
         defer_sync: bool = False,
     ) -> None:
         """``config``: the search (β bounds, seed, strategy, history, trust region); ``sampler``
         (``tpe`` or ``random``), ``candidates`` (TPE's expected-improvement candidates of the
-        ``forget``/``context`` proposal) and ``anchor`` (one of :data:`ANCHORS`) are what only
-        the offline evaluation varies."""
-        _check_settings(device_id, user_id, config, sampler, candidates, anchor)
+        ``forget``/``context`` proposal) are what only the offline evaluation varies."""
+        _check_settings(device_id, user_id, config, sampler, candidates)
         self.strategy = str(config.strategy)
         self._history = config.history
         self._candidates = candidates
@@ -288,7 +288,12 @@ class Tuner:
         self._radius = config.context_radius
         self._min_neighbours = config.min_neighbours
         self._wide_step = config.wide_step
-        self._anchor = anchor
+        self._anchor = str(config.anchor)
+        # Within the bounds, as every proposal: narrower bounds need no warm start of their own.
+        self._warm_start = tuple(
+            min(float(config.beta_max), max(float(config.beta_min), float(b)))
+            for b in config.warm_start
+        )
         self._fixed_beta = float(config.fixed_beta)
         self._seed = config.seed
         self._slim_trials: dict[tuple[int, float, float], FrozenTrial] = {}
@@ -336,7 +341,7 @@ class Tuner:
         # forget/context/fixed enqueue every β: the study's own sampler is never consulted, and
         # a random one costs nothing per ask (TPE would still scan the whole history).
         own = sampler if self.strategy in ("paper", "warm") else "random"
-        startup = len(WARM_START) if self.strategy == "warm" else n_startup_trials
+        startup = len(self._warm_start) if self.strategy == "warm" else n_startup_trials
         study_sampler = make_sampler(own, self.sampler_seed, startup)
         if existing_id is None:
             self._study = optuna.create_study(
@@ -435,15 +440,12 @@ class Tuner:
             return None
         trials = self._study.get_trials(deepcopy=False)
         n = len(trials)
-        if n < len(WARM_START):
-            warm = WARM_START[n]
-            if warm is None:
-                warm = self._beta_min if n == 1 else self._beta_max
-            return min(self._beta_max, max(self._beta_min, warm))
+        if n < len(self._warm_start):
+            return self._warm_start[n]
         if self.strategy == "warm":
             return None
         done = [t for t in trials if t.state == TrialState.COMPLETE]
-        if len(done) < len(WARM_START):
+        if len(done) < len(self._warm_start):
             return None  # the study's random sampler until three windows are scored
         step = self._max_step
         if self.strategy == "context" and context is not None:
@@ -466,7 +468,7 @@ class Tuner:
             storage=InMemoryStorage(),
             sampler=optuna.samplers.TPESampler(
                 seed=_resume_seed(self._seed, n) if n else self._seed,
-                n_startup_trials=len(WARM_START),
+                n_startup_trials=len(self._warm_start),
                 n_ei_candidates=self._candidates,
             ),
             direction="maximize",
@@ -480,7 +482,9 @@ class Tuner:
         if not chosen or self._anchor == "last":
             return last
         if self._anchor == "differenced":
-            return differenced_best(chosen, self._index, self._beta_min, self._beta_max)
+            return differenced_best(
+                chosen, self._index, self._beta_min, self._beta_max, reach=self._max_step
+            )
         return model_best(chosen, self._beta_min, self._beta_max)
 
     def _slim(self, trial: FrozenTrial, lo: float, hi: float) -> FrozenTrial:

@@ -27,7 +27,7 @@ from ground_station.tuner.context import (
     differenced_best,
     model_best,
 )
-from ground_station.tuner.tuner import WARM_START, Tuner
+from ground_station.tuner.tuner import Tuner
 from shared.config import CourseConfig, Segment, Terrain, TunerConfig
 from shared.protocol import DeviceState
 from tests.tuner.config import open_tuner
@@ -51,16 +51,28 @@ def make(opened: list[Tuner], path: Path, **kw: object) -> Tuner:
     return t
 
 
-def test_warm_start_is_paper_beta_then_the_bounds(tuners: list[Tuner], tmp_path: Path) -> None:
-    for strategy in ("warm", "forget", "context"):
-        t = make(tuners, tmp_path / strategy, strategy=strategy, beta_min=1.0, beta_max=2.5)
-        got = []
-        for _ in range(3):
-            p = t.ask(LEVEL)
-            got.append(p.beta)
-            t.tell(p.trial_number, -abs(p.beta - 2.0), LEVEL)
-        assert WARM_START[0] == 2.3
-        assert got == [2.3, 1.0, 2.5], strategy
+def test_warm_start_is_the_configured_betas_clipped_to_the_bounds(
+    tuners: list[Tuner], tmp_path: Path
+) -> None:
+    """The default start (1.3, 1.2, 1.4), a start given in the configuration (the paper's β and
+    the bounds), and a start outside narrowed bounds, clipped to them like every proposal."""
+    assert TunerConfig().warm_start == (1.3, 1.2, 1.4)
+    cases = [
+        ({}, [1.3, 1.2, 1.4]),
+        ({"warm_start": (2.3, 1.0, 2.5)}, [2.3, 1.0, 2.5]),
+        ({"warm_start": (2.3, 1.0, 2.5), "beta_min": 1.2, "beta_max": 2.0}, [2.0, 1.2, 2.0]),
+    ]
+    for i, (settings, want) in enumerate(cases):
+        for strategy in ("warm", "forget", "context"):
+            kw = {"beta_min": 1.0, "beta_max": 2.5, "warm_start": TunerConfig().warm_start}
+            kw |= settings
+            t = make(tuners, tmp_path / f"{strategy}{i}", strategy=strategy, **kw)
+            got = []
+            for _ in range(3):
+                p = t.ask(LEVEL)
+                got.append(p.beta)
+                t.tell(p.trial_number, -abs(p.beta - 2.0), LEVEL)
+            assert got == want, (strategy, settings)
 
 
 def test_fixed_strategy_always_proposes_fixed_beta(tuners: list[Tuner], tmp_path: Path) -> None:
@@ -194,8 +206,8 @@ def test_context_persists_in_the_journal(tuners: list[Tuner], tmp_path: Path) ->
 
 
 def test_max_step_around_the_fitted_best(tuners: list[Tuner], tmp_path: Path) -> None:
-    """The default anchor: proposals stay within max_step of the β that a quadratic fit of the
-    windows' f(β) puts highest (here 1.9), once the warm start has spanned the range."""
+    """The quadratic anchor (``model``): proposals stay within max_step of the β that a quadratic
+    fit of the windows' f(β) puts highest (here 1.9), once the warm start has spanned the range."""
     t = make(tuners, tmp_path, strategy="forget", max_step=0.2, seed=5, history=30)
     late = []
     for i in range(40):
@@ -228,6 +240,8 @@ def test_max_step_bounds_each_move(tuners: list[Tuner], tmp_path: Path) -> None:
         ({"strategy": "fixed", "fixed_beta": 3.0}, "fixed_beta"),
         ({"candidates": 0}, "candidates"),
         ({"anchor": "best"}, "anchor"),
+        ({"warm_start": ()}, "warm_start"),
+        ({"warm_start": (1.5, math.nan)}, "warm_start"),
     ],
 )
 def test_bad_strategy_arguments_are_named(tmp_path: Path, kw: dict[str, object], what: str) -> None:
@@ -385,6 +399,24 @@ def test_differenced_anchor_is_not_fooled_by_a_terrain_s_level() -> None:
     # SAME_GAIT); counted, it would pull the fit off.
     gap = np.linalg.norm((np.subtract(STAIRS.values(), LEVEL.values())) / CONTEXT_SCALE)
     assert gap > SAME_GAIT
+
+
+def test_differenced_anchor_is_trusted_only_near_the_beta_it_ran() -> None:
+    """Six windows at 1.2–1.4. Noise-free, the fit extrapolates a quadratic peaked at 1.9 exactly;
+    on a line rising with β it jumps to the bound 2.5, where nothing was run. With the trust
+    region's reach the best is sought at most that far beyond the β the pairs ran (1.5)."""
+    trials = []
+    for i, beta in enumerate((1.3, 1.2, 1.4, 1.3, 1.2, 1.4)):
+        trials.append(_told(i, beta, 0.5 - 0.05 * (beta - 1.9) ** 2, LEVEL))
+    for number, t in enumerate(trials):
+        t.number = number
+    index = ContextIndex()
+    assert differenced_best(trials, index, 1.0, 2.5) == pytest.approx(1.9, abs=0.011)
+    rising = [_told(t.number, t.params[PARAM], 0.5 + 0.2 * t.params[PARAM], LEVEL) for t in trials]
+    for number, t in enumerate(rising):
+        t.number = number
+    assert differenced_best(rising, index, 1.0, 2.5) == pytest.approx(2.5)
+    assert differenced_best(rising, index, 1.0, 2.5, reach=0.1) == pytest.approx(1.5)
 
 
 def test_differenced_anchor_keeps_beta_with_too_few_pairs() -> None:

@@ -9,11 +9,18 @@ from typing import Any
 import msgspec
 
 from ground_station.tuner.tuner import Tuner
-from shared.config import TunerConfig, TunerStrategy
+from shared.config import TunerAnchor, TunerConfig, TunerStrategy
 
-PAPER = TunerConfig(strategy=TunerStrategy.PAPER, history=24, max_step=None)
-"""The base of the tests' tuners (β in [1, 2.5], seed 0, 10 random start-up trials)."""
-KEYWORDS = ("sampler", "candidates", "anchor", "defer_sync")
+PAPER = TunerConfig(
+    strategy=TunerStrategy.PAPER,
+    history=24,
+    max_step=None,
+    anchor=TunerAnchor.MODEL,
+    warm_start=(2.3, 1.0, 2.5),
+)
+"""The base of the tests' tuners (β in [1, 2.5], seed 0, 10 random start-up trials; for the
+trust-region strategies, the quadratic anchor and the paper's β then the bounds to start)."""
+KEYWORDS = ("sampler", "candidates", "defer_sync")
 """What the tuner takes beside its TunerConfig."""
 
 
