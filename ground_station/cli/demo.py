@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -243,6 +244,9 @@ def run(args: argparse.Namespace) -> int:
     from ground_station import demo  # noqa: PLC0415
     from ground_station.output import write_json  # noqa: PLC0415
 
+    # SIGTERM (`timeout`, systemd, a closing terminal) ends the demo as Ctrl-C does: the
+    # finally clauses stop its station and device instead of leaving them running.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     plan = plan_from_args(args)
     _say(
         f"negdamp demo: device ⇄ {'router ⇄ ' if plan.router else ''}ground station over Zenoh "

@@ -290,3 +290,32 @@ def test_demo_stops_when_the_station_dies(tmp_path: Path) -> None:
     assert "ground.log" in err
     assert "Traceback" not in err
     assert not any(Path(f"/proc/{k}").exists() for k in children)  # the device stopped too
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
+def test_a_terminated_demo_stops_its_children(tmp_path: Path) -> None:
+    """SIGTERM to the demo (what `timeout` and systemd send) stops the station and the device
+    too, and the demo says it was interrupted; no orphan keeps walking its course."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "shared.cli", "demo", "--no-truth", "--rerun", "off", "--quiet",
+         "--out", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )  # fmt: skip
+    children: list[int] = []
+    try:
+        _wait_for((tmp_path / "device.log").exists, 60.0)
+        children = _children(proc.pid)
+        assert len(children) == 2
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        left = [k for k in children if Path(f"/proc/{k}").exists()]
+        for k in left:  # the test's own grandchildren, should the demo have left them
+            os.kill(k, signal.SIGINT)
+    assert not left, f"the demo left {left} running"
+    assert proc.returncode == 130, err
+    assert "negdamp demo: interrupted" in err
+    assert "Traceback" not in err
