@@ -440,13 +440,13 @@ class Tuner:
             return None
         trials = self._study.get_trials(deepcopy=False)
         n = len(trials)
-        if n < len(self._warm_start):
-            return self._warm_start[n]
-        if self.strategy == "warm":
-            return None
         done = [t for t in trials if t.state == TrialState.COMPLETE]
         if len(done) < len(self._warm_start):
-            return None  # the study's random sampler until three windows are scored
+            # Counted in scored windows: one that failed (standing still at a session's start,
+            # a link gap) is run again at its warm-start β, not replaced by a random draw.
+            return self._warm_start[len(done)]
+        if self.strategy == "warm":
+            return None
         step = self._max_step
         if self.strategy == "context" and context is not None:
             chosen = self._index.nearest(done, context, self._history, self._radius)

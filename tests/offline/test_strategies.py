@@ -75,6 +75,24 @@ def test_warm_start_is_the_configured_betas_clipped_to_the_bounds(
             assert got == want, (strategy, settings)
 
 
+def test_a_failed_window_does_not_use_up_the_warm_start(
+    tuners: list[Tuner], tmp_path: Path
+) -> None:
+    """A session that starts standing (its first windows fail): the warm start begins once
+    windows are scored, and each failed one is run again at its β, not at a random draw."""
+    for strategy in ("warm", "forget", "context"):
+        t = make(tuners, tmp_path / strategy, strategy=strategy, warm_start=(1.3, 1.2, 1.4))
+        got = []
+        for i in range(6):
+            p = t.ask(LEVEL)
+            got.append(p.beta)
+            if i in (0, 1, 3):
+                t.fail(p.trial_number, "standing")
+            else:
+                t.tell(p.trial_number, 0.5, LEVEL)
+        assert got == [1.3, 1.3, 1.3, 1.2, 1.2, 1.4], strategy
+
+
 def test_fixed_strategy_always_proposes_fixed_beta(tuners: list[Tuner], tmp_path: Path) -> None:
     t = make(tuners, tmp_path, strategy="fixed", fixed_beta=1.7)
     for _ in range(5):
