@@ -36,7 +36,7 @@ import statistics
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Final
+from typing import Any, Final
 
 import msgspec
 import numpy as np
@@ -97,6 +97,22 @@ class Variant(msgspec.Struct, frozen=True, kw_only=True):
 PAPER_WARM_START: Final = (2.3, 1.0, 2.5)
 """The start-up of ``warm`` and of the earlier defaults: the paper's treadmill β, then bounds."""
 
+_BEFORE: Final[dict[str, Any]] = {"anchor": "model", "warm_start": PAPER_WARM_START}
+"""What the default's variants before 2026-12-22 had: the quadratic anchor, the paper's start."""
+
+
+def _context(name: str, description: str, **settings: Any) -> Variant:
+    """A ``context`` variant: the default's history and trust region, ``settings`` replaced."""
+    return Variant(
+        name=name,
+        strategy="context",
+        history=TunerConfig().history,
+        max_step=TunerConfig().max_step,
+        description=description,
+        **settings,
+    )
+
+
 VARIANTS: dict[str, Variant] = {
     v.name: v
     for v in (
@@ -116,51 +132,35 @@ VARIANTS: dict[str, Variant] = {
             strategy="forget",
             history=40,
             max_step=0.2,
-            anchor="model",
-            warm_start=PAPER_WARM_START,
             description="start 2.3, 1.0, 2.5; TPE over the last 40 windows, ±0.2 of their "
             "fitted best",
+            **_BEFORE,
         ),
-        Variant(
-            name="context",
-            strategy="context",
-            history=TunerConfig().history,
-            max_step=TunerConfig().max_step,
-            description="the default: start 1.3, 1.2, 1.4; TPE over the 80 windows of the "
+        _context(
+            "context",
+            "the default: start 1.3, 1.2, 1.4; TPE over the 80 windows of the "
             "nearest gait context, ±0.1 of the best of f's changes between them",
         ),
-        Variant(
-            name="context-model",
-            strategy="context",
-            history=TunerConfig().history,
-            max_step=TunerConfig().max_step,
-            anchor="model",
-            warm_start=PAPER_WARM_START,
-            description="the default before: start 2.3, 1.0, 2.5; ±0.1 of the best of a "
+        _context(
+            "context-model",
+            "the default before: start 2.3, 1.0, 2.5; ±0.1 of the best of a "
             "quadratic fitted to f over the 80 windows of the nearest gait context",
+            **_BEFORE,
         ),
         *(
-            Variant(
-                name=f"context-r{radius:g}",
-                strategy="context",
-                history=TunerConfig().history,
-                max_step=TunerConfig().max_step,
+            _context(
+                f"context-r{radius:g}",
+                f"context-model, neighbours within {radius:g} gait units (else ±0.5 around them)",
                 context_radius=radius,
-                anchor="model",
-                warm_start=PAPER_WARM_START,
-                description=f"context-model, neighbours within {radius:g} gait units (else ±0.5 "
-                "around them)",
+                **_BEFORE,
             )
             for radius in (2.0, 3.0)
         ),
-        Variant(
-            name="context-diff",
-            strategy="context",
-            history=TunerConfig().history,
-            max_step=TunerConfig().max_step,
+        _context(
+            "context-diff",
+            "the default's anchor, the paper's start: 2.3, 1.0, 2.5, then "
+            "±0.1 around the best of f's changes between consecutive windows of one gait",
             warm_start=PAPER_WARM_START,
-            description="the default's anchor, the paper's start: 2.3, 1.0, 2.5, then ±0.1 "
-            "around the best of f's changes between consecutive windows of one gait",
         ),
         Variant(name="random", strategy="paper", sampler="random", description="random search"),
         Variant(name="fixed", strategy="fixed", description="fixed β = 2.3 (paper's treadmill)"),
