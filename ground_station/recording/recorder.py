@@ -91,14 +91,16 @@ class McapSink:
         self._w = Writer(self._f, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._w.start(profile="", library=f"negdamp {VERSION}")
         self._w.add_metadata("session", metadata)
-        self._w.flush()  # an MCAP file from the start, header and metadata on disk
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.messages = 0
         self.quarantined = quarantine.Skipped()
         """Messages written to the quarantine channel (of ``messages``), by key and reason."""
         self._clock = clock
-        self._last_flush = clock()
+        # The first flush is due at once: header and metadata reach the disk with the first
+        # message (or the recorder's first idle moment), and a disk that refuses them is reported
+        # as every later write error is (Recorder.error), not by the constructor.
+        self._last_flush = clock() - FLUSH_INTERVAL_S
 
     def _channel(self, key: str, kind: str) -> int:
         ch = self._channels.get(key)

@@ -49,9 +49,9 @@ def test_what_came_before_a_pause_reaches_the_disk_without_another_message(tmp_p
         for b in batches[:10]:
             now[0] += 1.0 / BATCHES_PER_S
             sink.write("negdamp/exo1/telemetry", protocol.TELEMETRY.encode(b), 1, 0)
-        on_disk = sum(1 for _ in iter_messages(path))
-        sink.flush_due()  # not yet due: 0.2 s since the sink opened
-        assert sum(1 for _ in iter_messages(path)) == on_disk < 10
+        on_disk = sum(1 for _ in iter_messages(path))  # the first message flushed at once
+        sink.flush_due()  # not yet due: 0.18 s since the first flush
+        assert sum(1 for _ in iter_messages(path)) == on_disk == 1
         now[0] += 0.4  # the pause
         sink.flush_due()
         assert sum(1 for _ in iter_messages(path)) == 10
