@@ -290,16 +290,20 @@ class Recorder:
         try:
             self.sink.write(key, payload, received_ns, _publish_time_ns(payload), bad)
         except OSError as exc:  # disk full, device gone: stop recording, keep tuning
-            self.error = f"recording to {self.sink.path} stopped: {exc.strerror or exc}"
-            log.error("%s", self.error)
+            self._stopped(exc)
 
     def _flush_due(self) -> None:
         if self.error is None:
             try:
                 self.sink.flush_due()
             except OSError as exc:
-                self.error = f"recording to {self.sink.path} stopped: {exc.strerror or exc}"
-                log.error("%s", self.error)
+                self._stopped(exc)
+
+    def _stopped(self, exc: OSError) -> None:
+        """A write to the file failed: recording stops (what follows is counted as dropped),
+        tuning goes on, and the error is logged and kept for the summary."""
+        self.error = f"recording to {self.sink.path} stopped: {exc.strerror or exc}"
+        log.error("%s", self.error)
 
     def _run(self) -> None:
         q = self._queue

@@ -5,11 +5,11 @@
   fraction of their own window: :class:`~ground_station.station.windowing.Context`) is nearest
   the latest window's — terrain-agnostic features, no terrain classifier (paper §II-B adapts β
   per user and terrain; the features stand in for the terrain).
-* Trust region: the proposal stays within ``max_step`` of an anchor; by default the β maximizing
-  a quadratic least-squares fit of f(β) over the chosen windows. The ``differenced`` anchor fits
-  the same quadratic to the *changes* of f between consecutive windows of one gait, so that what
-  differs between terrains (f ≈ 0.86 on stairs up, ≈ 0.5 on level ground, whatever β:
-  docs/tuner.md) cancels instead of being read as an effect of β.
+* Trust region: the proposal stays within ``max_step`` of an anchor: the β maximizing a
+  quadratic least-squares fit of f(β) over the chosen windows (``model``), or, by default, the
+  ``differenced`` anchor, which fits the same quadratic to the *changes* of f between consecutive
+  windows of one gait, so that what differs between terrains (f ≈ 0.86 on stairs up, ≈ 0.5 on
+  level ground, whatever β: docs/tuner.md) cancels instead of being read as an effect of β.
 """
 
 from __future__ import annotations

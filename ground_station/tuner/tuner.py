@@ -114,7 +114,7 @@ from ground_station.tuner.journal import (
     acquire_owner,
     repair_file,
 )
-from shared.config import TunerConfig
+from shared.config import TunerAnchor, TunerConfig
 
 __all__ = [
     "RESTART_REASON",
@@ -131,7 +131,7 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 SAMPLERS: Final = ("tpe", "random")
-ANCHORS: Final = ("model", "last", "differenced")
+ANCHORS: Final = tuple(a.value for a in TunerAnchor)
 """The trust region's centre: a quadratic fit of f(β), the previous β, or a quadratic fit of f's
 changes between consecutive windows (see the module docstring)."""
 STRATEGIES: Final = ("paper", "warm", "forget", "context", "fixed")
