@@ -225,6 +225,25 @@ class TunerAnchor(StrEnum):
     MODEL = "model"
     LAST = "last"
     DIFFERENCED = "differenced"
+    PRIOR = "prior"
+
+
+class TunerPrior(_Config, frozen=True):
+    """The ``prior`` anchor's population curve of f(β) (docs/tuner.md): q(β) = a·(β − β₀)² +
+    g·(β − β₀), a ~ N(``curvature``, ``curvature_sd``²), g ~ N(0, ``slope_sd``²). The defaults are
+    the 100 reference curves (25 simulated subjects × 4 walking terrains) of the evaluation's
+    choosing sets (subject seeds 0 and 5, ``negdamp sim tune-eval``), never its held-out ones."""
+
+    best_beta: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 1.0
+    """β₀: where the population's mean curve peaks (its mean slope is zero there)."""
+    curvature: Annotated[float, msgspec.Meta(ge=-10.0, le=0.0)] = -0.014
+    """Mean a, f per (N·m·s/rad)²; negative: f falls away from the best β."""
+    curvature_sd: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.012
+    slope_sd: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.021
+    """SD across people and terrains of f's slope at β₀, f per N·m·s/rad."""
+    change_sd: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.03
+    """SD of f's change between two consecutive 2 s windows of one gait at one β (robust SD
+    0.02–0.035 per terrain in the same runs, heavier tails)."""
 
 
 class TunerConfig(_Config, frozen=True):
@@ -254,10 +273,14 @@ class TunerConfig(_Config, frozen=True):
     """``forget``/``context``: how many past windows the proposal is drawn from."""
     max_step: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] | None = 0.1
     """``forget``/``context``: β moves at most this much from one window to the next."""
-    anchor: TunerAnchor = TunerAnchor.DIFFERENCED
-    """``forget``/``context``: the trust region's centre: ``differenced``, the best of a quadratic
-    fitted to f's changes between consecutive windows of one gait (terrains' different levels of f
-    cancel); ``model``, of a quadratic fitted to f itself; ``last``, the previous window's β."""
+    anchor: TunerAnchor = TunerAnchor.PRIOR
+    """``forget``/``context``: the trust region's centre: ``prior`` (the default), the best of a
+    quadratic fitted to f's changes between consecutive windows of one gait (terrains' different
+    levels of f cancel), Bayesian under a population's curve (``prior``) and robust to outlying
+    changes; ``differenced``, the same fit by plain least squares (the default of 2026-12-22);
+    ``model``, of a quadratic fitted to f itself; ``last``, the previous window's β."""
+    prior: TunerPrior = msgspec.field(default_factory=TunerPrior)
+    """``prior`` anchor: the population's curve of f(β) the fit starts from."""
     warm_start: Annotated[
         tuple[Annotated[float, msgspec.Meta(ge=0.0, le=10.0)], ...],
         msgspec.Meta(min_length=1, max_length=10),

@@ -24,12 +24,14 @@ VARIANT_NAMES = (
     "warm",
     "forget",
     "context",
+    "context-noprior",
     "context-model",
     "context-r2",
     "context-r3",
     "context-diff",
     "random",
     "fixed",
+    "fixed-1.1",
 )
 """``tune_eval.VARIANTS``' names (a test keeps them equal), here so ``--help`` imports no Optuna."""
 WALKING = tuple(t.value for t in Terrain if t is not Terrain.STANDING)

@@ -206,8 +206,8 @@ def tune_eval_figure(res: EvalResult, out: Path) -> Path:
     trace = fig.add_subplot(grid[1, :])
     run0 = res.runs[0]
     key = (run0.subject_id, run0.course, run0.seed)
-    others = [s for s in res.summaries if s.variant not in ("paper", "fixed")]
-    best = min(others, key=lambda s: s.regret_mean).variant if others else None
+    tuned = [s for s in res.summaries if s.variant != "paper" and not s.variant.startswith("fixed")]
+    best = min(tuned, key=lambda s: s.regret_mean).variant if tuned else None
     course = next(c for c in res.courses if c.name == run0.course)
     ref = next(r for r in res.references if r.subject_id == run0.subject_id)
     t0 = 0.0

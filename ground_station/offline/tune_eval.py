@@ -91,6 +91,7 @@ class Variant(msgspec.Struct, frozen=True, kw_only=True):
     """``context``: neighbours only within this gait distance, else a wider search."""
     min_neighbours: int = TunerConfig().min_neighbours
     wide_step: float = TunerConfig().wide_step
+    fixed_beta: float = TunerConfig().fixed_beta
     description: str = ""
 
 
@@ -138,8 +139,14 @@ VARIANTS: dict[str, Variant] = {
         ),
         _context(
             "context",
-            "the default: start 1.3, 1.2, 1.4; TPE over the 80 windows of the "
-            "nearest gait context, ±0.1 of the best of f's changes between them",
+            "the default: start 1.3, 1.2, 1.4; TPE over the 80 windows of the nearest gait "
+            "context, ±0.1 of the best of f's changes between them under the population's curve",
+        ),
+        _context(
+            "context-noprior",
+            "the default of 2026-12-22: the same without the population's curve (the plain "
+            "differenced fit)",
+            anchor="differenced",
         ),
         _context(
             "context-model",
@@ -158,12 +165,19 @@ VARIANTS: dict[str, Variant] = {
         ),
         _context(
             "context-diff",
-            "the default's anchor, the paper's start: 2.3, 1.0, 2.5, then "
-            "±0.1 around the best of f's changes between consecutive windows of one gait",
+            "the paper's start: 2.3, 1.0, 2.5, then ±0.1 around the best of f's changes "
+            "between consecutive windows of one gait (no population curve)",
+            anchor="differenced",
             warm_start=PAPER_WARM_START,
         ),
         Variant(name="random", strategy="paper", sampler="random", description="random search"),
         Variant(name="fixed", strategy="fixed", description="fixed β = 2.3 (paper's treadmill)"),
+        Variant(
+            name="fixed-1.1",
+            strategy="fixed",
+            fixed_beta=1.1,
+            description="fixed β = 1.1 (near the choosing sets' best single β for everyone)",
+        ),
     )
 }
 
@@ -395,6 +409,7 @@ class _Run:
             wide_step=variant.wide_step,
             anchor=TunerAnchor(variant.anchor),
             warm_start=variant.warm_start,
+            fixed_beta=variant.fixed_beta,
         )
         return lambda device_id: Tuner(
             Path(self.tmp.name),

@@ -6,17 +6,19 @@
   the latest window's — terrain-agnostic features, no terrain classifier (paper §II-B adapts β
   per user and terrain; the features stand in for the terrain).
 * Trust region: the proposal stays within ``max_step`` of an anchor: the β maximizing a
-  quadratic least-squares fit of f(β) over the chosen windows (``model``), or, by default, the
+  quadratic least-squares fit of f(β) over the chosen windows (``model``), or the
   ``differenced`` anchor, which fits the same quadratic to the *changes* of f between consecutive
   windows of one gait, so that what differs between terrains (f ≈ 0.86 on stairs up, ≈ 0.5 on
-  level ground, whatever β: docs/tuner.md) cancels instead of being read as an effect of β.
+  level ground, whatever β: docs/tuner.md) cancels instead of being read as an effect of β; or,
+  by default, the ``prior`` anchor: that fit as a robust Bayesian regression under a population's
+  curve (:class:`CurvePrior`).
 """
 
 from __future__ import annotations
 
 import math
 import warnings
-from typing import Final
+from typing import Final, NamedTuple
 
 import numpy as np
 from optuna.trial import FrozenTrial
@@ -34,6 +36,12 @@ SAME_GAIT: Final = 2.0
 units of :data:`CONTEXT_SCALE`) straddle a change of terrain, and their change of f is not used.
 One terrain's 2 s windows scatter by 0.8–1.5 units (mostly cadence, from two or three stance swaps
 per window); stairs up lie ≈ 4 units from level ground (docs/tuner.md)."""
+ROBUST_STEPS: Final = 6
+"""``prior`` anchor: reweighting iterations of its robust fit."""
+CAUCHY_C: Final = 2.385
+"""``prior`` anchor: the Cauchy weight's scale, in SDs of a change (95 % efficiency for Gaussian
+changes). Changes of f between windows of one gait have tails 2–3× their robust SD
+(docs/tuner.md)."""
 MIN_PAIRS: Final = 4
 """``differenced`` anchor: fewer usable pairs than this leave β where it is."""
 
@@ -61,12 +69,27 @@ def model_best(chosen: list[FrozenTrial], beta_min: float, beta_max: float) -> f
     return float(grid[int(np.argmax(fit(grid)))])
 
 
+class CurvePrior(NamedTuple):
+    """What is known of f(β) before a person's first window: a population's curve (``prior``
+    anchor, :func:`differenced_best`). In centred form q(β) = a·(β − β₀)² + g·(β − β₀), with
+    a ~ N(``curvature``, ``curvature_sd``²) and g ~ N(0, ``slope_sd``²): the population's f peaks at
+    β₀ = ``best_beta`` on average, and one person's slope there scatters by ``slope_sd``. The change
+    of f between two windows at one β scatters by ``change_sd`` (the windows' own noise)."""
+
+    best_beta: float
+    curvature: float
+    curvature_sd: float
+    slope_sd: float
+    change_sd: float
+
+
 def differenced_best(
     chosen: list[FrozenTrial],
     contexts: ContextIndex,
     beta_min: float,
     beta_max: float,
     reach: float | None = None,
+    prior: CurvePrior | None = None,
 ) -> float:
     """β maximizing q(β) = a·β² + b·β fitted to f's changes between consecutive windows.
 
@@ -77,7 +100,13 @@ def differenced_best(
     ``reach``: the fit is trusted only this far beyond the β its pairs ran (a line through
     windows at 1.2–1.4 says nothing about 2.5), so the best is sought there and the anchor walks
     outward at most ``reach`` a window; None: anywhere in [beta_min, beta_max].
-    With fewer than :data:`MIN_PAIRS` pairs, or β spread under 0.05, the latest β."""
+    With fewer than :data:`MIN_PAIRS` pairs, or β spread under 0.05, the latest β.
+
+    ``prior``: the fit is Bayesian instead, the posterior mean of (a, g) under the population's
+    curve (:class:`CurvePrior`; conjugate Gaussian, so a ridge regression toward it): with no
+    pairs the best is the prior's β₀, and a person's own changes of f move it only as far as they
+    outweigh the population's scatter (2 s windows at ±0.1 say little about a slope: each pair's
+    weight grows with its Δβ²). No pair minimum then."""
     latest = float(chosen[-1].params[PARAM])
     by_number = {t.number: t for t in chosen}
     rows: list[tuple[float, float]] = []
@@ -95,15 +124,46 @@ def differenced_best(
         rows.append((b1 * b1 - b0 * b0, b1 - b0))
         changes.append(value_of(t) - value_of(before))
         ran += (b0, b1)
+    lo, hi = beta_min, beta_max
+    if reach is not None:
+        ran = ran or [latest]
+        lo, hi = max(lo, min(ran) - reach), min(hi, max(ran) + reach)
+    grid = np.linspace(lo, hi, 151)
+    if prior is not None:
+        a, g = _posterior(rows, changes, prior)
+        x = grid - prior.best_beta
+        return float(grid[int(np.argmax(a * x * x + g * x))])
     spread = np.ptp([float(t.params[PARAM]) for t in chosen])
     if len(rows) < MIN_PAIRS or spread < 0.05:
         return latest
     (a, b), *_ = np.linalg.lstsq(np.asarray(rows), np.asarray(changes), rcond=None)
-    lo, hi = beta_min, beta_max
-    if reach is not None:
-        lo, hi = max(lo, min(ran) - reach), min(hi, max(ran) + reach)
-    grid = np.linspace(lo, hi, 151)
     return float(grid[int(np.argmax(a * grid * grid + b * grid))])
+
+
+def _posterior(
+    rows: list[tuple[float, float]], changes: list[float], prior: CurvePrior
+) -> tuple[float, float]:
+    """Posterior mode of (a, g) of :class:`CurvePrior` given the pairs ``rows`` (β_n² − β_(n−1)²,
+    β_n − β_(n−1)) and their changes of f, robust to outlying changes: the normal equations with
+    the prior's precision added, reweighted as for Cauchy-distributed changes."""
+    x = np.asarray(rows, dtype=float).reshape(-1, 2)
+    y = np.asarray(changes, dtype=float)
+    b0 = prior.best_beta
+    # In centred form: (β_n − β₀)² − (β_(n−1) − β₀)² = (β_n² − β_(n−1)²) − 2·β₀·(β_n − β_(n−1)).
+    centred = np.column_stack((x[:, 0] - 2.0 * b0 * x[:, 1], x[:, 1]))
+    prior_precision = np.diag((1.0 / prior.curvature_sd**2, 1.0 / prior.slope_sd**2))
+    prior_pull = np.array((prior.curvature / prior.curvature_sd**2, 0.0))
+    w = np.full(y.size, 1.0 / prior.change_sd**2)
+    theta = np.array((prior.curvature, 0.0))
+    for _ in range(ROBUST_STEPS):
+        theta = np.linalg.solve(
+            (centred.T * w) @ centred + prior_precision, (centred.T * w) @ y + prior_pull
+        )
+        # Cauchy weights (iteratively reweighted): a change many SDs off the fit — a window
+        # that straddles a change of terrain within SAME_GAIT — counts for little.
+        r = (y - centred @ theta) / (CAUCHY_C * prior.change_sd)
+        w = 1.0 / (prior.change_sd**2 * (1.0 + r * r))
+    return float(theta[0]), float(theta[1])
 
 
 class ContextIndex:

@@ -65,12 +65,13 @@ from:
   back. Contexts are kept in the journal (trial attribute).
 
   For both, the proposal is kept within ``max_step`` of an *anchor* (a trust region): by default
-  (``anchor="differenced"``) the best of a quadratic fitted to f's changes between consecutive
-  windows of one gait, so that terrains' different levels of f cancel
+  (``anchor="prior"``) the best of a quadratic fitted to f's changes between consecutive
+  windows of one gait, so that terrains' different levels of f cancel, as a robust Bayesian
+  regression under the population's curve ``TunerConfig.prior`` (2 s windows at ±0.1 say little
+  about a slope; docs/tuner.md); ``anchor="differenced"`` the same fit by least squares
   (:func:`~ground_station.tuner.context.differenced_best`); ``anchor="model"`` the β maximizing
-  a quadratic least-squares fit of f(β) itself over the same windows (the default before: a
-  change of terrain while β moves misleads it, docs/tuner.md); ``anchor="last"`` is the previous
-  window's β.
+  a quadratic least-squares fit of f(β) itself over the same windows (a change of terrain while
+  β moves misleads it, docs/tuner.md); ``anchor="last"`` is the previous window's β.
 * ``fixed``: β = ``fixed_beta`` every window (the paper's treadmill condition, 2.3).
 
 Random search is ``strategy="paper", sampler="random"``. The proposal of ``forget`` and
@@ -91,6 +92,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Final
 
+import msgspec
 import numpy as np
 import optuna
 from optuna.distributions import FloatDistribution
@@ -102,6 +104,7 @@ from ground_station.tuner.context import (
     CONTEXT_ATTR,
     PARAM,
     ContextIndex,
+    CurvePrior,
     differenced_best,
     model_best,
     value_of,
@@ -231,6 +234,19 @@ def _check_settings(
     if not warm or not all(isinstance(b, numbers.Real) and math.isfinite(b) for b in warm):
         raise ValueError(f"warm_start must be one or more finite β, got {warm!r}")
     _check_context(c)
+    _check_prior(c)
+
+
+def _check_prior(c: TunerConfig) -> None:
+    """The ``prior`` anchor's population curve (:class:`~shared.config.TunerPrior`)."""
+    p = c.prior
+    if not all(math.isfinite(x) for x in msgspec.structs.astuple(p)):
+        raise ValueError(f"prior's values must be finite, got {p!r}")
+    if p.curvature > 0:
+        raise ValueError(f"prior.curvature must be <= 0 (f falls away from the best), got {p!r}")
+    for name in ("curvature_sd", "slope_sd", "change_sd"):
+        if not getattr(p, name) > 0:
+            raise ValueError(f"prior.{name} must be > 0, got {getattr(p, name)!r}")
 
 
 def _check_context(c: TunerConfig) -> None:
@@ -289,6 +305,7 @@ class Tuner:
         self._min_neighbours = config.min_neighbours
         self._wide_step = config.wide_step
         self._anchor = str(config.anchor)
+        self._prior = CurvePrior(*msgspec.structs.astuple(config.prior))
         # Within the bounds, as every proposal: narrower bounds need no warm start of their own.
         self._warm_start = tuple(
             min(float(config.beta_max), max(float(config.beta_min), float(b)))
@@ -481,9 +498,14 @@ class Tuner:
         """The trust region's centre (:data:`ANCHORS`); ``last``: the previous window's β."""
         if not chosen or self._anchor == "last":
             return last
-        if self._anchor == "differenced":
+        if self._anchor in ("differenced", "prior"):
             return differenced_best(
-                chosen, self._index, self._beta_min, self._beta_max, reach=self._max_step
+                chosen,
+                self._index,
+                self._beta_min,
+                self._beta_max,
+                reach=self._max_step,
+                prior=self._prior if self._anchor == "prior" else None,
             )
         return model_best(chosen, self._beta_min, self._beta_max)
 

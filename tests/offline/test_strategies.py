@@ -5,7 +5,7 @@ the window code the live station and the offline evaluation share
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -24,11 +24,22 @@ from ground_station.tuner.context import (
     PARAM,
     SAME_GAIT,
     ContextIndex,
+    CurvePrior,
     differenced_best,
     model_best,
 )
 from ground_station.tuner.tuner import Tuner
-from shared.config import CourseConfig, Segment, Terrain, TunerConfig
+from shared.config import (
+    ConfigError,
+    CourseConfig,
+    Segment,
+    StationConfig,
+    Terrain,
+    TunerAnchor,
+    TunerConfig,
+    TunerPrior,
+    load_toml,
+)
 from shared.protocol import DeviceState
 from tests.tuner.config import open_tuner
 
@@ -260,6 +271,9 @@ def test_max_step_bounds_each_move(tuners: list[Tuner], tmp_path: Path) -> None:
         ({"anchor": "best"}, "anchor"),
         ({"warm_start": ()}, "warm_start"),
         ({"warm_start": (1.5, math.nan)}, "warm_start"),
+        ({"prior": TunerPrior(change_sd=-1.0)}, "prior.change_sd"),
+        ({"prior": TunerPrior(curvature=0.1)}, "prior.curvature"),
+        ({"prior": TunerPrior(best_beta=math.inf)}, "finite"),
     ],
 )
 def test_bad_strategy_arguments_are_named(tmp_path: Path, kw: dict[str, object], what: str) -> None:
@@ -462,3 +476,108 @@ def test_context_diff_variant_proposes_near_the_differenced_best(
             late.append(p.beta)
         t.tell(p.trial_number, (0.85 if stairs else 0.5) - 0.05 * (p.beta - 1.6) ** 2, ctx)
     assert max(abs(b - 1.6) for b in late) <= 0.1 + 0.1
+
+
+PRIOR = CurvePrior(
+    best_beta=1.0, curvature=-0.014, curvature_sd=0.012, slope_sd=0.021, change_sd=0.03
+)
+
+
+def _walk(
+    betas: list[float], curve: Callable[[float], float], noise: float = 0.0
+) -> list[FrozenTrial]:
+    """Consecutive windows of one gait at ``betas``, f = curve(β) (+ seeded Gaussian noise)."""
+    rng = np.random.default_rng(4)
+    trials = [
+        _told(i, b, curve(b) + noise * float(rng.normal()), LEVEL) for i, b in enumerate(betas)
+    ]
+    for number, t in enumerate(trials):
+        t.number = number
+    return trials
+
+
+def test_prior_anchor_without_pairs_is_the_population_s_best_within_reach() -> None:
+    """No usable pair yet (one window): the posterior is the prior, whose best is β₀ = 1.0, sought
+    within the reach of the β run; a prior peaked at 1.8 gives 1.8 without reach."""
+    one = _walk([1.3], lambda b: 0.5)
+    index = ContextIndex()
+    assert differenced_best(one, index, 1.0, 2.5, reach=0.1, prior=PRIOR) == pytest.approx(1.2)
+    high = PRIOR._replace(best_beta=1.8)
+    assert differenced_best(one, index, 1.0, 2.5, prior=high) == pytest.approx(1.8, abs=0.011)
+    # Without a prior, too few pairs leave β where it is.
+    assert differenced_best(one, index, 1.0, 2.5) == pytest.approx(1.3)
+
+
+def test_prior_anchor_moves_as_far_as_the_evidence_outweighs_the_population() -> None:
+    """A person whose f rises with β (best at the bound): six noise-free windows at ±0.1 around
+    1.3 are too little evidence against a population peaked at 1.0, and the anchor stays below
+    the plain fit's; a long walk over 1.0–2.5 carries it to the person's own best."""
+
+    def rising(b: float) -> float:
+        return 0.5 - 0.02 * (b - 2.5) ** 2
+
+    index = ContextIndex()
+    short = _walk([1.3, 1.2, 1.4, 1.3, 1.2, 1.4], rising)
+    plain = differenced_best(short, index, 1.0, 2.5, reach=0.1)
+    shrunk = differenced_best(short, index, 1.0, 2.5, reach=0.1, prior=PRIOR)
+    assert plain == pytest.approx(1.5)
+    assert shrunk < plain - 0.1
+    sweep = [float(b) for b in np.tile(np.linspace(1.0, 2.5, 16), 6)]
+    walked = _walk(sweep, rising, noise=0.01)
+    assert differenced_best(walked, index, 1.0, 2.5, prior=PRIOR) == pytest.approx(2.5, abs=0.15)
+
+
+def test_prior_anchor_with_a_vague_prior_is_the_plain_fit() -> None:
+    """The posterior mean is the least-squares fit regularised toward the prior: with a prior
+    100× vaguer than the data it gives the plain differenced fit's best."""
+
+    def peaked(b: float) -> float:
+        return 0.5 - 0.05 * (b - 1.7) ** 2
+
+    trials = _walk([1.2, 1.5, 1.9, 2.2, 1.4, 2.0, 1.6, 2.3, 1.1, 1.8], peaked, noise=0.005)
+    index = ContextIndex()
+    vague = PRIOR._replace(curvature_sd=10.0, slope_sd=10.0)
+    plain = differenced_best(trials, index, 1.0, 2.5)
+    assert differenced_best(trials, index, 1.0, 2.5, prior=vague) == pytest.approx(plain, abs=0.011)
+    assert plain == pytest.approx(1.7, abs=0.1)
+
+
+def test_the_prior_is_configuration_and_bad_values_are_named(tmp_path: Path) -> None:
+    """``[tuner.prior]`` in a station's TOML: read, and a zero SD refused naming the field."""
+    good = tmp_path / "good.toml"
+    good.write_text('[tuner]\nanchor = "prior"\n[tuner.prior]\nbest_beta = 1.4\n')
+    cfg = load_toml(good, StationConfig)
+    assert cfg.tuner.anchor is TunerAnchor.PRIOR
+    assert cfg.tuner.prior.best_beta == 1.4
+    assert cfg.tuner.prior.curvature == TunerConfig().prior.curvature
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[tuner.prior]\nslope_sd = 0.0\n")
+    with pytest.raises(ConfigError, match=r"slope_sd"):
+        load_toml(bad, StationConfig)
+
+
+def test_the_prior_anchor_keeps_the_population_s_best_until_the_evidence_says_otherwise(
+    tuners: list[Tuner], tmp_path: Path
+) -> None:
+    """A tuner with the default ``prior`` anchor, one gait, f = 0.5 − 0.05·(β − best)² plus the
+    2 s windows' noise (SD 0.02), 150 windows from the warm start 1.3, 1.2, 1.4. A person whose
+    best is the population's (1.0) is kept there. One whose best is 1.8 is found with a trust
+    region of ±0.3 (changes of f over larger steps carry more evidence) and not with ±0.1 (150
+    windows of ±0.1 do not outweigh the population's curve: docs/tuner.md)."""
+    rng = np.random.default_rng(11)
+
+    def session(best: float, step: float) -> float:
+        t = make(tuners, tmp_path / f"{best}-{step}", strategy="context", max_step=step, seed=5,
+                 anchor="prior", warm_start=(1.3, 1.2, 1.4))  # fmt: skip
+        betas = []
+        for _ in range(150):
+            p = t.ask(LEVEL)
+            betas.append(p.beta)
+            f = 0.5 - 0.05 * (p.beta - best) ** 2 + 0.02 * float(rng.normal())
+            t.tell(p.trial_number, f, LEVEL)
+        return float(np.mean(betas[-30:]))
+
+    kept, found, not_found = session(1.0, 0.1), session(1.8, 0.3), session(1.8, 0.1)
+    assert kept == pytest.approx(1.0, abs=0.15)
+    assert found == pytest.approx(1.8, abs=0.3)
+    assert not_found < 1.5
