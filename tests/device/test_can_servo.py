@@ -248,13 +248,20 @@ def test_the_device_command_selects_the_backend_and_refuses_a_silent_bus() -> No
 # --- one 20 s run at 500 Hz, shared ---------------------------------------------------------
 
 
+ROUNDS = 4
+"""Rounds of the 20 s comparison (:func:`run20`)."""
+
+
 @pytest.fixture(scope="module")
 def run20() -> dict[str, object]:
     """20 s of the live loop (real clock, 500 Hz) stepping a device over the emulated CAN servos,
     and 20 s stepping one over the simulator, the bench's comparison in the same run: one after
-    the other, each run on a timer of its own (neither's ticks wait on the other's), the sim's
-    10 s before the CAN run and 10 s after, so that a load on the host that drifts over the 40 s
-    falls on both alike."""
+    the other, each run on a timer of its own (neither's ticks wait on the other's), interleaved
+    in :data:`ROUNDS` rounds of sim, CAN, sim (2.5 s, 5 s, 2.5 s), so that the host's slow
+    stretches — steal of a few seconds on this shared VM, which the loop's SCHED_FIFO does not
+    shield — fall on both alike. (With one 20 s CAN run between two 10 s sim runs, the CAN run
+    alone caught such a stretch in 1 of 3 fresh-clone runs: 17–18 late ticks against 0. Under an
+    even load, two CPU hogs beside the loop, the two had 4 and 3.)"""
     backend, servos = open_emulated(
         CanServoConfig(), loop_hz=500.0, subject=DEFAULT_SUBJECT, course=default_course()
     )
@@ -265,10 +272,12 @@ def run20() -> dict[str, object]:
         DeviceCore(DeviceConfig(device_id=d, start_mode="fixed"), b, lk, clock.now())
         for d, b, lk in (("can", backend, link), ("sim", sim, MemoryLink(keep=0)))
     )
+    sim_timing, can_timing = [], []
     try:
-        sim_timing = [_run(sim_core, clock, 10.0)]
-        timing = _run(core, clock, 20.0)
-        sim_timing.append(_run(sim_core, clock, 10.0))
+        for _ in range(ROUNDS):
+            sim_timing.append(_run(sim_core, clock, 20.0 / ROUNDS / 2))
+            can_timing.append(_run(core, clock, 20.0 / ROUNDS))
+            sim_timing.append(_run(sim_core, clock, 20.0 / ROUNDS / 2))
     finally:
         backend.close()
         sim.close()
@@ -276,7 +285,7 @@ def run20() -> dict[str, object]:
         "core": core,
         "backend": backend,
         "servos": servos,
-        "timing": timing,
+        "can_timing": can_timing,
         "link": link,
         "sim_core": sim_core,
         "sim_timing": sim_timing,
@@ -347,27 +356,30 @@ def test_20_s_late_ticks_within_the_bench_criterion_beside_the_sim(
 ) -> None:
     can_core: DeviceCore = run20["core"]  # type: ignore[assignment]
     sim_core: DeviceCore = run20["sim_core"]  # type: ignore[assignment]
-    can: TimingStats = run20["timing"]  # type: ignore[assignment]
+    can_runs: list[TimingStats] = run20["can_timing"]  # type: ignore[assignment]
     sim_runs: list[TimingStats] = run20["sim_timing"]  # type: ignore[assignment]
     sim_ticks = sum(s.ticks for s in sim_runs)
     sim_late = sum(s.late_ticks for s in sim_runs)
-    assert can.ticks == sim_ticks == 10_000
+    can_ticks = sum(s.ticks for s in can_runs)
+    can_late = sum(s.late_ticks for s in can_runs)
+    assert can_ticks == sim_ticks == 10_000
     # `negdamp bench`'s late-tick criterion (ground_station/bench/system.py): ticks more than 1 ms
     # late at most LATE_RATIO_MAX × a baseline's in the same run, the ratio computed as the bench
-    # does (late_ratio_to). The baseline here is the sim backend's 20 s, its 10 s before the CAN
-    # run and its 10 s after. A count of late ticks under 3 cannot be told from none (3.0 is the
+    # does (late_ratio_to). The baseline here is the sim backend's 20 s, in the rounds around
+    # the CAN run's (run20). A count of late ticks under 3 cannot be told from none (3.0 is the
     # 95 % upper bound of a Poisson count of 0), so the sim's count is taken as at least 3: on a
     # quiet host both backends have 0–2 late ticks in 10 000, and 6 against 1 is noise, not 6×.
-    can_pct, sim_pct = 100.0 * can.late_fraction, 100.0 * sim_late / sim_ticks
+    can_pct, sim_pct = 100.0 * can_late / can_ticks, 100.0 * sim_late / sim_ticks
     ratio, note = late_ratio_to(can_pct, max(sim_late, POISSON_ZERO_95) / sim_ticks, sim_ticks)
     print(
-        f"ticks > 1 ms late: CAN {can.late_ticks} ({can_pct:.3f} %), sim {sim_late} "
+        f"ticks > 1 ms late: CAN {can_late} ({can_pct:.3f} %), sim {sim_late} "
         f"({sim_pct:.3f} %); per-tick work p50: CAN {can_core.run_work_us(50):.1f} µs, "
-        f"sim {sim_core.run_work_us(50):.1f} µs"
+        f"sim {sim_core.run_work_us(50):.1f} µs; late per run: CAN "
+        f"{[r.late_ticks for r in can_runs]}, sim {[r.late_ticks for r in sim_runs]}"
     )
     assert ratio is None or ratio <= LATE_RATIO_MAX, (
         f"the bench's criterion (ticks > 1 ms late ≤ {LATE_RATIO_MAX:g}× the baseline's) against "
-        f"the sim backend in the same run: CAN {can.late_ticks} of {can.ticks} late "
+        f"the sim backend in the same run: CAN {can_late} of {can_ticks} late "
         f"({can_pct:.3f} %), sim {sim_late} of {sim_ticks} ({sim_pct:.3f} %): "
         f"{ratio:.1f}×{note}"
     )
