@@ -11,19 +11,20 @@
   windows of one gait, so that what differs between terrains (f ≈ 0.86 on stairs up, ≈ 0.5 on
   level ground, whatever β: docs/tuner.md) cancels instead of being read as an effect of β; or,
   by default, the ``prior`` anchor: that fit as a robust Bayesian regression under a population's
-  curve (:class:`CurvePrior`).
+  curve (:class:`~shared.config.TunerPrior`).
 """
 
 from __future__ import annotations
 
 import math
 import warnings
-from typing import Final, NamedTuple
+from typing import Final
 
 import numpy as np
 from optuna.trial import FrozenTrial
 
 from ground_station.station.windowing import Context
+from shared.config import TunerPrior
 
 PARAM: Final = "beta"
 """The study's one parameter."""
@@ -69,27 +70,13 @@ def model_best(chosen: list[FrozenTrial], beta_min: float, beta_max: float) -> f
     return float(grid[int(np.argmax(fit(grid)))])
 
 
-class CurvePrior(NamedTuple):
-    """What is known of f(β) before a person's first window: a population's curve (``prior``
-    anchor, :func:`differenced_best`). In centred form q(β) = a·(β − β₀)² + g·(β − β₀), with
-    a ~ N(``curvature``, ``curvature_sd``²) and g ~ N(0, ``slope_sd``²): the population's f peaks at
-    β₀ = ``best_beta`` on average, and one person's slope there scatters by ``slope_sd``. The change
-    of f between two windows at one β scatters by ``change_sd`` (the windows' own noise)."""
-
-    best_beta: float
-    curvature: float
-    curvature_sd: float
-    slope_sd: float
-    change_sd: float
-
-
 def differenced_best(
     chosen: list[FrozenTrial],
     contexts: ContextIndex,
     beta_min: float,
     beta_max: float,
     reach: float | None = None,
-    prior: CurvePrior | None = None,
+    prior: TunerPrior | None = None,
 ) -> float:
     """β maximizing q(β) = a·β² + b·β fitted to f's changes between consecutive windows.
 
@@ -102,8 +89,9 @@ def differenced_best(
     outward at most ``reach`` a window; None: anywhere in [beta_min, beta_max].
     With fewer than :data:`MIN_PAIRS` pairs, or β spread under 0.05, the latest β.
 
-    ``prior``: the fit is Bayesian instead, the posterior mean of (a, g) under the population's
-    curve (:class:`CurvePrior`; conjugate Gaussian, so a ridge regression toward it): with no
+    ``prior``: the fit is Bayesian instead, in centred form q(β) = a·(β − β₀)² + g·(β − β₀) under
+    the population's curve (:class:`~shared.config.TunerPrior`: a Gaussian prior on a and g, a
+    ridge regression toward it) and robust to outlying changes (:func:`_posterior`): with no
     pairs the best is the prior's β₀, and a person's own changes of f move it only as far as they
     outweigh the population's scatter (2 s windows at ±0.1 say little about a slope: each pair's
     weight grows with its Δβ²). No pair minimum then."""
@@ -141,11 +129,12 @@ def differenced_best(
 
 
 def _posterior(
-    rows: list[tuple[float, float]], changes: list[float], prior: CurvePrior
+    rows: list[tuple[float, float]], changes: list[float], prior: TunerPrior
 ) -> tuple[float, float]:
-    """Posterior mode of (a, g) of :class:`CurvePrior` given the pairs ``rows`` (β_n² − β_(n−1)²,
-    β_n − β_(n−1)) and their changes of f, robust to outlying changes: the normal equations with
-    the prior's precision added, reweighted as for Cauchy-distributed changes."""
+    """Posterior mode of (a, g) of :class:`~shared.config.TunerPrior` given the pairs ``rows``
+    (β_n² − β_(n−1)², β_n − β_(n−1)) and their changes of f, robust to outlying changes: the
+    normal equations with the prior's precision added, reweighted as for Cauchy-distributed
+    changes."""
     x = np.asarray(rows, dtype=float).reshape(-1, 2)
     y = np.asarray(changes, dtype=float)
     b0 = prior.best_beta
@@ -154,7 +143,7 @@ def _posterior(
     prior_precision = np.diag((1.0 / prior.curvature_sd**2, 1.0 / prior.slope_sd**2))
     prior_pull = np.array((prior.curvature / prior.curvature_sd**2, 0.0))
     w = np.full(y.size, 1.0 / prior.change_sd**2)
-    theta = np.array((prior.curvature, 0.0))
+    theta = np.zeros(2)
     for _ in range(ROBUST_STEPS):
         theta = np.linalg.solve(
             (centred.T * w) @ centred + prior_precision, (centred.T * w) @ y + prior_pull

@@ -104,7 +104,6 @@ from ground_station.tuner.context import (
     CONTEXT_ATTR,
     PARAM,
     ContextIndex,
-    CurvePrior,
     differenced_best,
     model_best,
     value_of,
@@ -305,7 +304,7 @@ class Tuner:
         self._min_neighbours = config.min_neighbours
         self._wide_step = config.wide_step
         self._anchor = str(config.anchor)
-        self._prior = CurvePrior(*msgspec.structs.astuple(config.prior))
+        self._prior = config.prior
         # Within the bounds, as every proposal: narrower bounds need no warm start of their own.
         self._warm_start = tuple(
             min(float(config.beta_max), max(float(config.beta_min), float(b)))

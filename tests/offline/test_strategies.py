@@ -8,6 +8,7 @@ import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import optuna
 import pytest
@@ -24,13 +25,11 @@ from ground_station.tuner.context import (
     PARAM,
     SAME_GAIT,
     ContextIndex,
-    CurvePrior,
     differenced_best,
     model_best,
 )
 from ground_station.tuner.tuner import Tuner
 from shared.config import (
-    ConfigError,
     CourseConfig,
     Segment,
     StationConfig,
@@ -40,6 +39,7 @@ from shared.config import (
     TunerPrior,
     load_toml,
 )
+from shared.errors import ConfigError
 from shared.protocol import DeviceState
 from tests.tuner.config import open_tuner
 
@@ -478,9 +478,7 @@ def test_context_diff_variant_proposes_near_the_differenced_best(
     assert max(abs(b - 1.6) for b in late) <= 0.1 + 0.1
 
 
-PRIOR = CurvePrior(
-    best_beta=1.0, curvature=-0.014, curvature_sd=0.012, slope_sd=0.021, change_sd=0.03
-)
+PRIOR = TunerPrior()
 
 
 def _walk(
@@ -502,7 +500,7 @@ def test_prior_anchor_without_pairs_is_the_population_s_best_within_reach() -> N
     one = _walk([1.3], lambda b: 0.5)
     index = ContextIndex()
     assert differenced_best(one, index, 1.0, 2.5, reach=0.1, prior=PRIOR) == pytest.approx(1.2)
-    high = PRIOR._replace(best_beta=1.8)
+    high = msgspec.structs.replace(PRIOR, best_beta=1.8)
     assert differenced_best(one, index, 1.0, 2.5, prior=high) == pytest.approx(1.8, abs=0.011)
     # Without a prior, too few pairs leave β where it is.
     assert differenced_best(one, index, 1.0, 2.5) == pytest.approx(1.3)
@@ -536,7 +534,7 @@ def test_prior_anchor_with_a_vague_prior_is_the_plain_fit() -> None:
 
     trials = _walk([1.2, 1.5, 1.9, 2.2, 1.4, 2.0, 1.6, 2.3, 1.1, 1.8], peaked, noise=0.005)
     index = ContextIndex()
-    vague = PRIOR._replace(curvature_sd=10.0, slope_sd=10.0)
+    vague = msgspec.structs.replace(PRIOR, curvature_sd=10.0, slope_sd=10.0)
     plain = differenced_best(trials, index, 1.0, 2.5)
     assert differenced_best(trials, index, 1.0, 2.5, prior=vague) == pytest.approx(plain, abs=0.011)
     assert plain == pytest.approx(1.7, abs=0.1)
