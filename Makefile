@@ -34,9 +34,11 @@ typecheck: install
 # 2-core machine when nothing else runs beside them, and two workers made them flaky (2 of 5
 # fresh-clone runs). For a quicker local run: make test PYTEST_ARGS="-n 2 --dist loadscope"
 # (each module whole on one worker, its shared demo or session once; slow modules first).
+# The 20 slowest tests are listed at the end of each run: where make test's minutes go (the goal
+# is under 10).
 PYTEST_ARGS ?=
 pytest: install
-	$(BIN)/pytest -q $(PYTEST_ARGS)
+	$(BIN)/pytest -q --durations=20 $(PYTEST_ARGS)
 
 test: lint typecheck pytest
 
