@@ -112,20 +112,23 @@ def differenced_best(
         rows.append((b1 * b1 - b0 * b0, b1 - b0))
         changes.append(value_of(t) - value_of(before))
         ran += (b0, b1)
+    if prior is None:
+        spread = np.ptp([float(t.params[PARAM]) for t in chosen])
+        if len(rows) < MIN_PAIRS or spread < 0.05:
+            return latest
     lo, hi = beta_min, beta_max
     if reach is not None:
-        ran = ran or [latest]
+        ran = ran or [latest]  # no pair yet (the prior alone): around the latest β
         lo, hi = max(lo, min(ran) - reach), min(hi, max(ran) + reach)
     grid = np.linspace(lo, hi, 151)
-    if prior is not None:
+    if prior is None:
+        (a, b), *_ = np.linalg.lstsq(np.asarray(rows), np.asarray(changes), rcond=None)
+        q = a * grid * grid + b * grid
+    else:
         a, g = _posterior(rows, changes, prior)
         x = grid - prior.best_beta
-        return float(grid[int(np.argmax(a * x * x + g * x))])
-    spread = np.ptp([float(t.params[PARAM]) for t in chosen])
-    if len(rows) < MIN_PAIRS or spread < 0.05:
-        return latest
-    (a, b), *_ = np.linalg.lstsq(np.asarray(rows), np.asarray(changes), rcond=None)
-    return float(grid[int(np.argmax(a * grid * grid + b * grid))])
+        q = a * x * x + g * x
+    return float(grid[int(np.argmax(q))])
 
 
 def _posterior(

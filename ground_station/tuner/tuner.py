@@ -135,7 +135,8 @@ _log = logging.getLogger(__name__)
 SAMPLERS: Final = ("tpe", "random")
 ANCHORS: Final = tuple(a.value for a in TunerAnchor)
 """The trust region's centre: a quadratic fit of f(β), the previous β, or a quadratic fit of f's
-changes between consecutive windows (see the module docstring)."""
+changes between consecutive windows, by least squares or under the population's curve (see the
+module docstring)."""
 STRATEGIES: Final = ("paper", "warm", "forget", "context", "fixed")
 SLIM_CACHE_PER_HISTORY: Final = 4
 """The slim trials cached (:meth:`Tuner._slim`) are at most this many times ``history``, then
