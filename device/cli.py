@@ -41,7 +41,7 @@ if TYPE_CHECKING:  # the loop, its link and numpy load only when the device runs
     import zenoh
 
     from device.backends.base import Backend
-    from device.link import ZenohLink
+    from device.link import Publisher, ZenohLink
     from device.runtime import DeviceCore
     from device.timing import LoopTimer, MonotonicClock, TimingStats
     from shared import protocol
@@ -149,11 +149,15 @@ class Fleet:
     cores: list[DeviceCore]
     clock: MonotonicClock
     timer: LoopTimer
+    publisher: Publisher | None = None
+    """A fleet's links' shared publisher thread (None: one device, whose link has its own)."""
 
     def close(self) -> None:
         """Close the links (flushing what they hold), then the session."""
         for link in self.links:
             link.close()
+        if self.publisher is not None:
+            self.publisher.close(2.0)
         self.session.close()
 
 
@@ -181,7 +185,7 @@ def make_backends(
 def build(cfg: DeviceConfig, backends: list[Backend]) -> Fleet:
     """Open the session and give every backend its link (answering config queries with its
     configuration) and its core; the loop timer warms the first core's law in its spin."""
-    from device.link import ZenohLink  # noqa: PLC0415 (a fast --help)
+    from device.link import Publisher, ZenohLink  # noqa: PLC0415 (a fast --help)
     from device.runtime import DeviceCore  # noqa: PLC0415
     from device.timing import LoopTimer, MonotonicClock  # noqa: PLC0415
 
@@ -190,6 +194,8 @@ def build(cfg: DeviceConfig, backends: list[Backend]) -> Fleet:
     clock = MonotonicClock()
     cores: list[DeviceCore] = []
     links: list[ZenohLink] = []
+    # A fleet's links share one publisher thread, its queue as deep as theirs would be together.
+    shared = Publisher(cfg.queue_batches * len(backends)) if len(backends) > 1 else None
     for dev_id, backend in zip(ids, backends, strict=True):
         dcfg = msgspec.structs.replace(cfg, device_id=dev_id)
         config_json = json.dumps(
@@ -203,13 +209,14 @@ def build(cfg: DeviceConfig, backends: list[Backend]) -> Fleet:
             dev_id,
             queue_size=cfg.queue_batches,
             config_reply=lambda c=config_json: c,  # type: ignore[misc]
+            publisher=shared,
         )
         links.append(link)
         cores.append(DeviceCore(dcfg, backend, link, clock.now()))
     # The first device's control law is run (and discarded) in the spin before each deadline,
     # so the tick starts with it in cache: ~20 % less work per tick (docs/benchmarks.md).
     timer = LoopTimer(1.0 / cfg.controller.loop_hz, clock=clock, before_spin=cores[0].warm)
-    return Fleet(cfg, ids, backends, session, links, cores, clock, timer)
+    return Fleet(cfg, ids, backends, session, links, cores, clock, timer, shared)
 
 
 def _warn(message: str) -> None:
@@ -281,7 +288,8 @@ def finish(fleet: Fleet, qos: CpuLatencyRequest | None) -> list[protocol.Status]
     shutdown(fleet.cores, fleet.timer, clock)
     if qos is not None:
         qos.close()
-    finals = [core.status(clock.now(), fleet.timer, 0.0) for core in fleet.cores]
+    stats = fleet.timer.stats()
+    finals = [core.status(clock.now(), stats, 0.0) for core in fleet.cores]
     for link, final in zip(fleet.links, finals, strict=True):
         link.send("status", final)
     fleet.close()

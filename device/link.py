@@ -70,8 +70,56 @@ def _cached_publisher(session: zenoh.Session, key: str, history: int) -> ze.Adva
     )
 
 
+class Publisher:
+    """The thread that encodes and puts what links hand it, oldest first, so the loop never
+    waits on encoding or the network. A device has its own; a simulated fleet's links share one:
+    a thread per link, each woken for its own few messages a tick, contended with the loop for
+    the interpreter (docs/benchmarks.md, the fleet runs)."""
+
+    def __init__(self, queue_size: int) -> None:
+        self._out: queue.Queue[tuple[ZenohLink, str, Any] | threading.Event | None] = queue.Queue(
+            maxsize=queue_size
+        )
+        self._thread = threading.Thread(target=self._run, name="negdamp-publisher", daemon=True)
+        self._thread.start()
+
+    def submit(self, link: ZenohLink, kind: str, msg: msgspec.Struct) -> bool:
+        """Queue one message of ``link``'s; False if the queue is full (the caller counts it)."""
+        try:
+            self._out.put_nowait((link, kind, msg))
+        except queue.Full:
+            return False
+        return True
+
+    def flush(self, timeout_s: float) -> None:
+        """Wait, up to ``timeout_s``, until everything queued so far has been put."""
+        done = threading.Event()
+        with contextlib.suppress(queue.Full):
+            self._out.put(done, timeout=timeout_s)
+            done.wait(timeout_s)
+
+    def close(self, timeout_s: float) -> None:
+        """Put what is queued (bounded by ``timeout_s``), then end the thread."""
+        with contextlib.suppress(queue.Full):
+            self._out.put(None, timeout=timeout_s)
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            item = self._out.get()
+            if item is None:
+                return
+            if isinstance(item, threading.Event):
+                item.set()
+            else:
+                link, kind, msg = item
+                link.publish(kind, msg)
+
+
 class ZenohLink:
-    """Everything the device says and hears over Zenoh."""
+    """Everything the device says and hears over Zenoh. ``publisher``: a fleet's shared
+    :class:`Publisher` (which its owner closes); by default the link has its own, of
+    ``queue_size`` messages."""
 
     def __init__(
         self,
@@ -80,6 +128,7 @@ class ZenohLink:
         *,
         queue_size: int,
         config_reply: Callable[[], bytes],
+        publisher: Publisher | None = None,
     ) -> None:
         self.session = session
         self.device_id = device_id
@@ -100,7 +149,6 @@ class ZenohLink:
         """True while a ground station's liveliness token is alive; False once every one seen has
         gone; None before any was seen. A plain attribute, set by the liveliness callback: the loop
         reads it every tick."""
-        self._out: queue.Queue[tuple[str, Any] | None] = queue.Queue(maxsize=queue_size)
         self.sent = {"telemetry": 0, "status": 0, "events": 0}
         self.dropped = 0
         self.publish_errors = 0
@@ -131,9 +179,8 @@ class ZenohLink:
         self._token = session.liveliness().declare_token(keys.device_alive(device_id))
         self._config_reply = config_reply
         self._queryable = session.declare_queryable(keys.config(device_id), self._on_query)
-        self._thread = threading.Thread(target=self._publish_loop, name="negdamp-publisher")
-        self._thread.daemon = True
-        self._thread.start()
+        self._own_publisher = publisher is None
+        self._publisher = Publisher(queue_size) if publisher is None else publisher
 
     # --- the loop's drain of the command channels ---------------------------------------------
 
@@ -214,33 +261,26 @@ class ZenohLink:
 
     def send(self, kind: str, msg: msgspec.Struct) -> bool:
         """Hand a message to the publisher thread; False (and counted) if its queue is full."""
+        if self._publisher.submit(self, kind, msg):
+            return True
+        self.dropped += 1
+        return False
+
+    def publish(self, kind: str, msg: msgspec.Struct) -> None:
+        """Encode and put one message: on the publisher thread."""
         try:
-            self._out.put_nowait((kind, msg))
-        except queue.Full:
-            self.dropped += 1
-            return False
-        return True
-
-    # --- publisher thread ----------------------------------------------------------------------
-
-    def _publish_loop(self) -> None:
-        while True:
-            item = self._out.get()
-            if item is None:
-                return
-            kind, msg = item
-            try:
-                self._pubs[kind].put(protocol.CODECS[kind].encode(msg))
-                self.sent[kind] += 1
-            except zenoh.ZError as exc:  # a closed or failing session must not kill the thread
-                self.publish_errors += 1
-                log.warning("publish %s failed: %s", kind, exc)
+            self._pubs[kind].put(protocol.CODECS[kind].encode(msg))
+            self.sent[kind] += 1
+        except zenoh.ZError as exc:  # a closed or failing session must not kill the thread
+            self.publish_errors += 1
+            log.warning("publish %s failed: %s", kind, exc)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Flush what is queued (bounded by ``timeout_s``), then undeclare everything."""
-        with contextlib.suppress(queue.Full):
-            self._out.put(None, timeout=timeout_s)
-        self._thread.join(timeout_s)
+        if self._own_publisher:
+            self._publisher.close(timeout_s)
+        else:
+            self._publisher.flush(timeout_s)
         self._mode_rx.undeclare()
         self._beta_rx.undeclare()
         self._station_watch.undeclare()

@@ -45,7 +45,7 @@ import numpy as np
 from device.backends.base import Backend
 from device.controller import Measurement, Output, Params, State, clear_fault, step
 from device.controller import Mode as LawMode
-from device.timing import Clock, LoopTimer
+from device.timing import Clock, LoopTimer, TimingStats
 from shared import protocol
 from shared.collector import paused_gc
 from shared.config import DeviceConfig, Fallback
@@ -464,8 +464,9 @@ class DeviceCore:
         i = int(np.searchsorted(cum, q / 100.0 * cum[-1]))
         return (min(i, WORK_BINS - 1) + 0.5) * WORK_BIN_US
 
-    def status(self, now: float, timer: LoopTimer, cpu_pct: float) -> protocol.Status:
-        st = timer.stats()
+    def status(self, now: float, st: TimingStats, cpu_pct: float) -> protocol.Status:
+        """The status message: ``st`` is the loop timer's statistics (one snapshot serves every
+        device of a fleet, :func:`run_loop`)."""
         work = sorted(self.work_us[-2000:]) or [0.0]
         self._status_seq += 1
         rejected = dict(self.counters.rejected)
@@ -536,6 +537,20 @@ def cpu_seconds() -> float:
     return r.ru_utime + r.ru_stime
 
 
+class _CpuMeter:
+    """The process's CPU use between successive calls, % of one core."""
+
+    def __init__(self) -> None:
+        self._cpu, self._wall, self._pct = cpu_seconds(), time.monotonic(), 0.0
+
+    def percent(self) -> float:
+        cpu, wall = cpu_seconds(), time.monotonic()
+        if wall > self._wall:
+            self._pct = 100.0 * (cpu - self._cpu) / (wall - self._wall)
+        self._cpu, self._wall = cpu, wall
+        return self._pct
+
+
 def run_loop(
     cores: Sequence[DeviceCore],
     timer: LoopTimer,
@@ -574,10 +589,19 @@ def _loop(
 ) -> None:
     first = cores[0]
     perf_counter = time.perf_counter
-    cpu0, wall0 = cpu_seconds(), time.monotonic()
+    cpu = _CpuMeter()
     cpu_pct = 0.0
     overruns = 0
     status_every = first._status_every
+    # Status messages at status_hz: the first device's on the tick that ends each period (with
+    # the period's one snapshot of the loop's timing and CPU, and a young-generation collection),
+    # a fleet's others spread over the period, at most ceil(N / status_every) a tick. All N on
+    # one tick (each a sort of its work samples and a struct) ran that tick ~12 ms late at N = 32:
+    # 6 % late ticks (docs/benchmarks.md, the fleet runs).
+    due: list[list[DeviceCore]] = [[] for _ in range(status_every)]
+    for i, c in enumerate(cores):
+        due[(i * status_every // len(cores)) % status_every].append(c)
+    stats = timer.stats()
     # In the tick's slack, on this thread, outside the timed work, up to IDLE_MARGIN_S before the
     # next deadline: a step of deferred backend work (the simulator's next chunk of intent), then
     # the links' drain of what the network delivered (the one place commands enter the queues the
@@ -603,15 +627,13 @@ def _loop(
             work.append((perf_counter() - w0) * 1e6)
             if len(work) > WORK_KEPT:
                 c.fold_work()
-        if first.tick % status_every == 0:
-            cpu1, wall1 = cpu_seconds(), time.monotonic()
-            if wall1 > wall0:
-                cpu_pct = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
-            cpu0, wall0 = cpu1, wall1
-            for c in cores:
-                c.link.send("status", c.status(t, timer, cpu_pct))
-            # Young generations with every status; everything every ~10 s (cheap once frozen).
+        phase = first.tick % status_every
+        if phase == 0:
+            stats, cpu_pct = timer.stats(), cpu.percent()
+            # Young generations every period; everything every ~10 s (cheap once frozen).
             gc.collect(2 if first.tick % (50 * status_every) == 0 else 1)
+        for c in due[phase]:
+            c.link.send("status", c.status(t, stats, cpu_pct))
         until = timer.next_deadline - IDLE_MARGIN_S
         if n_idle:
             for j in range(n_idle):

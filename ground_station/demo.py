@@ -486,6 +486,11 @@ def _device_and_link(dev: dict[str, Any], g: dict[str, Any]) -> dict[str, Any]:
         "ticks": dev["ticks"],
         "late_ticks": timing["late_ticks"],
         "late_fraction": timing["late_ticks"] / max(1, timing["ticks"]),
+        # Deadlines skipped after a long overrun are neither served nor late: counted apart,
+        # and together with the late ones as the share of all deadlines not met on time.
+        "missed_deadlines": timing["missed_deadlines"],
+        "late_or_missed_fraction": (timing["late_ticks"] + timing["missed_deadlines"])
+        / max(1, timing["ticks"] + timing["missed_deadlines"]),
         "mean_rate_hz": timing["mean_rate_hz"],
         "max_lateness_ms": timing["max_lateness_s"] * 1e3,
         "work_us_p50": dev["work_us_p50"],

@@ -23,7 +23,7 @@ def bench_fleet(repeats: int) -> list[BenchResult]:
     for n in FLEET_SIZES:
         s, ground = demo(FLEET_SECONDS, "--devices", str(n), slack_s=240.0)
         if single is None:
-            single = float(s["late_fraction"])
+            single = float(s["late_or_missed_fraction"])
         results += fleet_results(n, s, ground, single)
     return results
 
@@ -32,7 +32,7 @@ def fleet_results(
     n: int, s: dict[str, Any], ground: dict[str, Any], single_late: float | None = None
 ) -> list[BenchResult]:
     """The rows of one fleet size, from the demo's summary ``s`` and the station's;
-    ``single_late``: the late-tick fraction of one device alone, the baseline."""
+    ``single_late``: the late-or-missed fraction of one device alone, the baseline."""
     fleet = s.get("fleet") or [  # one device: its figures are the summary's own
         {
             "windows_scored": s["windows_scored"],
@@ -45,7 +45,9 @@ def fleet_results(
     failed = sum(d["windows_failed"] for d in fleet)
     rtts = [d["round_trip_ms_p99"] for d in fleet if d["round_trip_ms_p99"] is not None]
     gaps = sum(d["gaps"] for d in fleet)
-    late_pct = 100.0 * float(s["late_fraction"])
+    # A saturated loop skips deadlines after its long overruns (LoopTimer): those count too, or a
+    # loop that keeps up less would look better.
+    late_pct = 100.0 * float(s["late_or_missed_fraction"])
     return [
         result(
             f"fleet {n}: windows scored per device per minute",
@@ -57,7 +59,7 @@ def fleet_results(
         ),
         round_trip_row(f"fleet {n}", rtts),
         result(
-            f"fleet {n}: device loop ticks > 1 ms late",
+            f"fleet {n}: device loop deadlines > 1 ms late or missed",
             late_pct,
             "%",
             "1 device",

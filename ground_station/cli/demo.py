@@ -296,7 +296,8 @@ def format_summary(s: dict[str, Any]) -> str:
     parts = [
         f"""
 ticks {s["ticks"]}   mean rate {s["mean_rate_hz"]:.2f} Hz   late (> 1 ms) {s["late_ticks"]} \
-({100 * s["late_fraction"]:.2f} %)   max lateness {s["max_lateness_ms"]:.1f} ms
+({100 * s["late_fraction"]:.2f} %)   missed deadlines {s["missed_deadlines"]}   max lateness \
+{s["max_lateness_ms"]:.1f} ms
 per-tick work p50 {s["work_us_p50"]:.1f} µs, p99 {s["work_us_p99"]:.1f} µs   loop \
 {s.get("device_scheduling") or "—"}
 samples sent {s["samples_sent"]}   received {s["samples_received"]}   gaps \

@@ -112,7 +112,7 @@ def _undo(s: EmulatedServos) -> None:
 
 def _status(core: DeviceCore) -> protocol.Status:
     """The core's status as a remote reader decodes it."""
-    st = core.status(core.tick * DT, LoopTimer(DT, clock=FakeClock()), 0.0)
+    st = core.status(core.tick * DT, LoopTimer(DT, clock=FakeClock()).stats(), 0.0)
     return protocol.STATUS.decode(protocol.STATUS.encode(st))
 
 

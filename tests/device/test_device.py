@@ -121,7 +121,7 @@ def test_fallback_holds_then_ramps_to_beta_min_when_the_station_dies() -> None:
     assert core.beta_applied == 2.2  # holding
     run(core, 0.2)
     assert core.beta_applied == 1.0  # then β_min
-    st = core.status(core.tick * DT, _timer(), 0.0)
+    st = core.status(core.tick * DT, _timer().stats(), 0.0)
     assert st.fallback == "hold_then_min"
     assert not st.link_ok
     flags = [f for k, m in link.messages if k == "telemetry" for f in m.flags]  # type: ignore[attr-defined]
@@ -285,7 +285,7 @@ def test_the_summary_s_work_is_the_whole_run_s_not_the_latest_ticks() -> None:
     for q in (50, 99):
         assert core.run_work_us(q) == pytest.approx(np.percentile(every, q), abs=WORK_BIN_US)
     assert core.run_work_us(50) > 40.0  # two thirds of the run were slow
-    status = core.status(0.0, LoopTimer(DT, clock=FakeClock()), 0.0)
+    status = core.status(0.0, LoopTimer(DT, clock=FakeClock()).stats(), 0.0)
     assert status.loop.work_p50_us < 15.0  # the latest ticks were fast
     assert core.run_work_us(50) == core.run_work_us(50)  # reading it folds nothing away
 
@@ -339,6 +339,46 @@ def test_a_fleet_s_deferred_work_keeps_clear_of_the_next_deadline_and_takes_turn
     assert firsts[:6] == [0, 1, 2, 0, 1, 2]
     for c in cores:  # two steps a tick are plenty: every chunk was ready in time
         assert c.backend._plant.prepared_at_refill == 0  # type: ignore[attr-defined]
+
+
+def test_a_fleet_s_status_messages_are_spread_over_the_period_on_one_timing_snapshot(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Each device sends its status at status_hz, the first on the tick that ends each period
+    (as a device alone does), the others spread over the period: never two on one tick for a
+    fleet smaller than a period's ticks. The loop's timing statistics (two percentiles) are
+    computed once per period for the whole fleet, not once per device."""
+    clock = FakeClock()
+    timer = LoopTimer(DT, clock=clock)
+    snapshots: list[int] = []
+    stats = timer.stats
+
+    def counted() -> object:
+        snapshots.append(timer.tick)
+        return stats()
+
+    monkeypatch.setattr(timer, "stats", counted)
+    n = 8
+    links = [MemoryLink() for _ in range(n)]
+    cores = [
+        DeviceCore(DeviceConfig(), SimBackend(SUBJECT, default_course(), seed=i), link, 0.0)
+        for i, link in enumerate(links)
+    ]
+    run_loop(cores, timer, clock, duration_s=2.0, should_stop=threading.Event())
+    every = cores[0]._status_every
+    assert every == 100  # 5 Hz at 500 Hz
+    sent_at: list[list[int]] = [
+        [round(m.t_mono_s / DT) for k, m in link.messages if k == "status"]  # type: ignore[attr-defined]
+        for link in links
+    ]
+    assert sent_at[0] == list(range(every, 1001, every))  # the first device: as alone
+    for ticks in sent_at:
+        assert len(ticks) == 10  # 5 Hz for 2 s, every device
+        assert set(np.diff(ticks)) == {every}
+    per_tick = collections.Counter(t for ticks in sent_at for t in ticks)
+    assert max(per_tick.values()) == 1
+    assert len({t % every for t in per_tick}) == n  # n phases, one per device
+    assert len(snapshots) == 1 + 10  # before the loop, then once a period
 
 
 def test_warming_the_control_law_changes_nothing(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -100,6 +100,13 @@ def test_demo_tunes_over_zenoh_for_30_s(demos: dict[str, DemoRun]) -> None:
     assert s["commands_accepted"] >= s["windows_scored"]
     assert s["commands_rejected"] == {}
     assert abs(s["mean_rate_hz"] - 500.0) < 2.5
+    # Skipped deadlines are counted apart from late ones, and both in the share not met on time.
+    dev = json.loads((run.out / "device_summary.json").read_text())["timing"]
+    assert s["missed_deadlines"] == dev["missed_deadlines"]
+    assert s["late_or_missed_fraction"] == pytest.approx(
+        (s["late_ticks"] + s["missed_deadlines"]) / (dev["ticks"] + s["missed_deadlines"])
+    )
+    assert f"missed deadlines {s['missed_deadlines']}" in run.output
     # The round trip by stage (issue #19): every stage in the station's summary, and window by
     # window the round trip's stages add up to it (one host: the device's clock is the
     # station's, so none is negative).
