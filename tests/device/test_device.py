@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from device.backends.sim import SimBackend
-from device.link import CLOCK_EVERY, COMMAND_QUEUE, ZenohLink
+from device.link import CLOCK_EVERY, COMMAND_QUEUE, Publisher, ZenohLink
 from device.memory_link import MemoryLink
 from device.runtime import (
     COMMANDS_PER_TICK,
@@ -26,6 +26,7 @@ from device.runtime import (
     slew_beta,
 )
 from device.timing import FakeClock, LoopTimer
+from ground_station.bench import samples
 from shared import keys, protocol
 from shared.config import DeviceConfig, SubjectConfig, default_course
 from shared.protocol import DeviceFlag, DeviceState
@@ -432,6 +433,43 @@ def zlink() -> Iterator[tuple[zenoh.Session, ZenohLink]]:
     finally:
         link.close()
         session.close()
+
+
+def test_a_fleet_s_links_share_one_publisher_and_each_close_flushes_its_own(
+    zlink: tuple[zenoh.Session, ZenohLink],
+) -> None:
+    """Two links on one shared Publisher: each message is put on its own link's key, in order;
+    closing one link puts everything queued before it undeclares, and the other goes on."""
+    session, _ = zlink
+    got: dict[str, list[int]] = {"a": [], "b": []}
+    subs = [
+        session.declare_subscriber(
+            keys.status(dev),
+            lambda s, dev=dev: got[dev].append(protocol.STATUS.decode(s.payload.to_bytes()).seq),
+        )
+        for dev in ("a", "b")
+    ]
+    shared = Publisher(queue_size=64)
+    links = {
+        dev: ZenohLink(session, dev, queue_size=8, config_reply=lambda: b"{}", publisher=shared)
+        for dev in ("a", "b")
+    }
+    try:
+        for seq in range(1, 21):  # 40 messages: more than a link's own queue_size of 8
+            for dev, link in links.items():
+                assert link.send("status", samples.status(device_id=dev, seq=seq))
+        links["a"].close()
+        assert links["a"].sent["status"] == 20  # all of a's were put before it closed
+        assert links["b"].send("status", samples.status(device_id="b", seq=21))
+        links["b"].close()
+        assert links["b"].sent["status"] == 21
+        assert got == {"a": list(range(1, 21)), "b": list(range(1, 22))}  # local delivery
+        assert links["a"].dropped == links["b"].dropped == 0
+    finally:
+        shared.close(2.0)
+        for sub in subs:
+            sub.undeclare()
+    assert not shared._thread.is_alive()
 
 
 def _counted(link: ZenohLink) -> int:
