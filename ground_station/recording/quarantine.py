@@ -60,14 +60,19 @@ def schema_json() -> bytes:
 
 def verdict(key: str, payload: bytes) -> tuple[str, str] | None:
     """None when ``payload`` decodes with its key's codec; else ``(reason, detail)``."""
+    return check(key, payload)[1]
+
+
+def check(key: str, payload: bytes) -> tuple[msgspec.Struct | None, tuple[str, str] | None]:
+    """``(message, None)`` when ``payload`` decodes with its key's codec; else ``(None, (reason,
+    detail))``: :func:`verdict`, with the decoded message for a caller that reads it too."""
     kind = protocol.kind_of(key)
     if kind is None:
-        return UNKNOWN_KEY, "no negdamp message is sent on this key"
+        return None, (UNKNOWN_KEY, "no negdamp message is sent on this key")
     try:
-        protocol.CODECS[kind].decode(payload)
+        return protocol.CODECS[kind].decode(payload), None
     except protocol.Rejected as exc:
-        return str(exc.reason), exc.detail[:MAX_DETAIL]
-    return None
+        return None, (str(exc.reason), exc.detail[:MAX_DETAIL])
 
 
 def record(key: str, payload: bytes, reason: str, detail: str) -> bytes:

@@ -35,6 +35,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
+import msgspec
 import zenoh
 from mcap.writer import CompressionType, Writer
 
@@ -175,8 +176,12 @@ class McapSink:
         self._f.close()
 
 
-def _publish_time_ns(payload: bytes) -> int:
-    """The sender's ``t_mono_s`` in ns, found without decoding the whole message."""
+def _publish_time_ns(payload: bytes, msg: msgspec.Struct | None = None) -> int:
+    """The sender's ``t_mono_s`` in ns: from ``msg``, the payload decoded, when given (its
+    ``protocol.Time`` is in range), else found in the bytes without decoding them."""
+    t_msg = getattr(msg, "t_mono_s", None)
+    if isinstance(t_msg, float):
+        return int(t_msg * 1e9)
     i = payload.rfind(b'"t_mono_s":')
     if i < 0:
         return 0
@@ -278,7 +283,7 @@ class Recorder:
             return
         payload = sample.payload.to_bytes()
         key = str(sample.key_expr)
-        bad = quarantine.verdict(key, payload)
+        msg, bad = quarantine.check(key, payload)
         # Only valid messages are deduplicated: a peer's repeated garbage is kept, every copy.
         if (
             bad is None
@@ -288,7 +293,7 @@ class Recorder:
             self.duplicates += 1
             return
         try:
-            self.sink.write(key, payload, received_ns, _publish_time_ns(payload), bad)
+            self.sink.write(key, payload, received_ns, _publish_time_ns(payload, msg), bad)
         except OSError as exc:  # disk full, device gone: stop recording, keep tuning
             self._stopped(exc)
 

@@ -14,12 +14,14 @@ from collections import Counter
 from pathlib import Path
 
 import jsonschema
+import msgspec
 import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from ground_station.bench import samples
 from ground_station.recording import quarantine
-from ground_station.recording.recorder import McapSink, Recorder
+from ground_station.recording.recorder import McapSink, Recorder, _publish_time_ns
 from shared import protocol
 from shared.config import ZenohConfig
 from shared.transport import open_session
@@ -233,6 +235,25 @@ def test_the_sink_quarantines_what_does_not_decode(tmp_path: Path) -> None:
         ("negdamp/exo1/cmd/beta", "out_of_range"): 1,
     }
     assert quarantine.decode(_raw_messages(path)[0]).truncated
+
+
+def test_the_publish_time_read_from_the_decoded_message_is_the_byte_scan_s() -> None:
+    """The recorder takes a valid message's publish time from the message it decoded to check it
+    (no second pass over the bytes): the same ns as the scan of the bytes, which bad ones keep."""
+    for kind, default in samples.by_kind().items():
+        for t in (0.0, 1e-9, 3.25e-3, 12.345678901234567, 86399.99, 1e10):
+            msg = msgspec.structs.replace(default, t_mono_s=t)
+            payload = protocol.CODECS[kind].encode(msg)
+            decoded, bad = quarantine.check(f"negdamp/exo1/{kind}", payload)
+            assert bad is None
+            assert decoded == msg
+            assert _publish_time_ns(payload, decoded) == _publish_time_ns(payload), (kind, t)
+            assert _publish_time_ns(payload, decoded) == int(t * 1e9)
+    hostile = b'{"v": 1, "t_mono_s": 1e999}'
+    decoded, bad = quarantine.check("negdamp/exo1/cmd/beta", hostile)
+    assert decoded is None
+    assert bad is not None
+    assert _publish_time_ns(hostile, decoded) == 0  # out of MCAP's range: not a time
 
 
 def test_a_demo_under_hostile_traffic_exits_0_with_its_report(tmp_path: Path) -> None:
