@@ -186,9 +186,12 @@ class ZenohLink:
 
     def drain(self, until: float, now: Callable[[], float]) -> None:
         """Move what Zenoh has delivered into :attr:`priority` and :attr:`commands`: at most
-        ``RECEIVE_PER_TICK`` samples, and none once ``now()`` reaches ``until`` (read every
-        ``CLOCK_EVERY``). Mode commands first, so only mode junk can stand between the loop and a
-        stop; β with what is left. Every sample taken is queued or counted."""
+        ``RECEIVE_PER_TICK`` samples; from each channel the first ``CLOCK_EVERY`` whatever the
+        clock, then more until ``now()`` (read every ``CLOCK_EVERY``) reaches ``until``. The
+        floor is for a loop that runs late, with no slack before its next deadline: it still
+        takes up a stop and a β every tick (a saturated fleet's commands waited seconds without
+        it, docs/benchmarks.md). Mode commands first, so only mode junk can stand between the
+        loop and a stop; β with what is left. Every sample taken is queued or counted."""
         left = self._drain_modes(RECEIVE_PER_TICK, until, now)
         if left:
             self._drain_betas(left, until, now)
@@ -197,13 +200,14 @@ class ZenohLink:
         """Drain the mode channel (see :meth:`drain`); returns what is left of the budget."""
         recv = self._mode_rx.try_recv
         commands, priority = self.commands, self.priority
-        while left:
-            if not left % CLOCK_EVERY and now() >= until:
-                return 0
+        taken = 0
+        while taken < left:
+            if taken and not taken % CLOCK_EVERY and now() >= until:
+                break
             sample = recv()
             if sample is None:
-                return left
-            left -= 1
+                break
+            taken += 1
             payload = sample.payload
             if len(payload) > protocol.MAX_COMMAND_BYTES:  # counted without copying it
                 self.too_large += 1
@@ -217,19 +221,20 @@ class ZenohLink:
                 self.overflow += 1
             else:
                 commands.append(("mode", raw))
-        return 0
+        return left - taken
 
     def _drain_betas(self, left: int, until: float, now: Callable[[], float]) -> None:
         """Drain the β channel (see :meth:`drain`)."""
         recv = self._beta_rx.try_recv
         commands = self.commands
-        while left:
-            if not left % CLOCK_EVERY and now() >= until:
+        taken = 0
+        while taken < left:
+            if taken and not taken % CLOCK_EVERY and now() >= until:
                 return
             sample = recv()
             if sample is None:
                 return
-            left -= 1
+            taken += 1
             if len(commands) >= COMMAND_QUEUE:  # a flood: counted unread, whatever its size
                 self.overflow += 1
                 continue

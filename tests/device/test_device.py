@@ -513,18 +513,38 @@ def test_a_stop_behind_a_flood_is_drained_first_and_every_sample_is_counted(
 
 
 def test_the_drain_keeps_to_its_time_bound(zlink: tuple[zenoh.Session, ZenohLink]) -> None:
-    """The drain reads the clock every CLOCK_EVERY samples and stops once it reaches ``until``
-    (the loop's margin before the next deadline): a clock that advances 1 s per read and a
-    bound 4 s ahead let three batches of β through (the empty mode channel read it first)."""
+    """The drain takes a channel's first CLOCK_EVERY samples, then reads the clock every
+    CLOCK_EVERY and stops once it reaches ``until`` (the loop's margin before the next
+    deadline): a clock that advances 1 s per read and a bound 4 s ahead let five batches of β
+    through (the empty mode channel needed no read)."""
     session, link = zlink
     for i in range(500):
         session.put(keys.cmd_beta("t1"), beta_cmd(i + 1, 1.5)[1])
     reads = iter(range(100))
     link.drain(4.0, lambda: float(next(reads)))
-    assert len(link.commands) == 3 * CLOCK_EVERY
-    assert next(reads) == 5  # read at 0 (modes), 1, 2, 3 (go on) and 4 (stop)
+    assert len(link.commands) == 5 * CLOCK_EVERY
+    assert next(reads) == 5  # read at 0, 1, 2, 3 (go on) and 4 (stop)
     link.drain(1e9, lambda: 0.0)
     assert len(link.commands) == 500
+
+
+def test_a_loop_with_no_slack_still_takes_up_a_stop_and_a_beta_every_tick(
+    zlink: tuple[zenoh.Session, ZenohLink],
+) -> None:
+    """A loop that runs late calls the drain with its bound already passed: each channel still
+    gives up its first CLOCK_EVERY samples, so a stop (and a β) is never held back for as long
+    as the loop stays behind, and no more than those are taken while it is."""
+    session, link = zlink
+    session.put(keys.cmd_mode("t1"), mode_cmd(1, "stop")[1])
+    for i in range(3 * CLOCK_EVERY):
+        session.put(keys.cmd_beta("t1"), beta_cmd(i + 1, 1.5)[1])
+    late = lambda: 10.0  # noqa: E731 (a clock past the bound of 1.0)
+    link.drain(1.0, late)
+    assert list(link.priority) == [mode_cmd(1, "stop")[1]]
+    assert len(link.commands) == CLOCK_EVERY  # the β channel's first block, and no more
+    for tick in range(2, 4):
+        link.drain(1.0, late)
+        assert len(link.commands) == tick * CLOCK_EVERY
 
 
 def test_the_loop_drains_its_links_once_a_tick_within_the_margin() -> None:
