@@ -72,9 +72,9 @@ def _cached_publisher(session: zenoh.Session, key: str, history: int) -> ze.Adva
 
 class Publisher:
     """The thread that encodes and puts what links hand it, oldest first, so the loop never
-    waits on encoding or the network. A device has its own; a simulated fleet's links share one:
-    a thread per link, each woken for its own few messages a tick, contended with the loop for
-    the interpreter (docs/benchmarks.md, the fleet runs)."""
+    waits on encoding or the network. A device has its own; a simulated fleet's links share one,
+    because a thread per link, each woken for its own few messages a tick, contended with the
+    loop for the interpreter (docs/benchmarks.md, the fleet runs)."""
 
     def __init__(self, queue_size: int) -> None:
         self._out: queue.Queue[tuple[ZenohLink, str, Any] | threading.Event | None] = queue.Queue(
