@@ -228,6 +228,49 @@ _ar1 = _ar1_compiled if JIT else _ar1_rows
 """The recursion the noise grid runs: compiled where numba is installed."""
 
 
+def _catmull_rom_rows(g: F64, j: NDArray[np.intp], x: F64, base: int, last: int) -> F64:
+    """Catmull–Rom interpolation of the grid ``g`` (point, channel; point 0 is grid index
+    ``base``) at grid coordinates ``x`` (``j`` = ⌊x⌋), the neighbours clamped to grid indices
+    0 … ``last``: numpy over whole arrays (no numba)."""
+    p0, p1 = g[np.maximum(j - 1, 0) - base], g[j - base]
+    p2, p3 = g[j + 1 - base], g[np.minimum(j + 2, last) - base]
+    u = (x - j)[:, None]
+    out: F64 = 0.5 * (
+        2.0 * p1
+        + (p2 - p0) * u
+        + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * u * u
+        + (3.0 * p1 - p0 - 3.0 * p2 + p3) * u * u * u
+    )
+    return out
+
+
+@jit
+def _catmull_rom_compiled(g: F64, j: NDArray[np.intp], x: F64, base: int, last: int) -> F64:
+    """:func:`_catmull_rom_rows`, compiled: per element the same operations in the same order, so
+    the same bits (tests/device/test_sim.py), without the ~20 temporary arrays of a 15 000-tick
+    chunk (docs/benchmarks.md, offline speed)."""
+    n, channels = j.shape[0], g.shape[1]
+    out = np.empty((n, channels))
+    for i in range(n):
+        ji = j[i]
+        u = x[i] - ji
+        i0, i1 = max(ji - 1, 0) - base, ji - base
+        i2, i3 = ji + 1 - base, min(ji + 2, last) - base
+        for c in range(channels):
+            p0, p1, p2, p3 = g[i0, c], g[i1, c], g[i2, c], g[i3, c]
+            out[i, c] = 0.5 * (
+                2.0 * p1
+                + (p2 - p0) * u
+                + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * u * u
+                + (3.0 * p1 - p0 - 3.0 * p2 + p3) * u * u * u
+            )
+    return out
+
+
+_catmull_rom = _catmull_rom_compiled if JIT else _catmull_rom_rows
+"""The noise grid's interpolation: compiled where numba is installed."""
+
+
 class OUNoise:
     """Unit-variance Ornstein–Uhlenbeck noise on a coarse grid, extended on demand (deterministic).
 
@@ -268,22 +311,13 @@ class OUNoise:
                 f"noise asked at t = {first / self.rate_hz:.2f} s, forgotten "
                 f"(kept from {self._base / self.rate_hz:.2f} s)"
             )
-        # Catmull–Rom interpolation: C¹, so the intent's velocity and acceleration stay smooth.
-        g = self._grid
-        base = self._base
-        p0, p1 = g[np.maximum(j - 1, 0) - base], g[j - base]
-        p2, p3 = g[j + 1 - base], g[np.minimum(j + 2, have - 1) - base]
+        # Catmull–Rom interpolation (C¹, so the intent's velocity and acceleration stay smooth),
+        # from the grid as it is, before the points no longer needed are let go.
+        out = _catmull_rom(self._grid, j, x, self._base, have - 1)
         keep_from = first - 1 - math.ceil(self.KEEP_S * self.rate_hz)
-        if keep_from > base:
-            self._grid = g[keep_from - base :]  # a view; the next extension copies
+        if keep_from > self._base:
+            self._grid = self._grid[keep_from - self._base :]  # a view; the next extension copies
             self._base = keep_from
-        u = (x - j)[:, None]
-        out: F64 = 0.5 * (
-            2.0 * p1
-            + (p2 - p0) * u
-            + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * u * u
-            + (3.0 * p1 - p0 - 3.0 * p2 + p3) * u * u * u
-        )
         return out
 
 
@@ -401,8 +435,13 @@ class IntentGenerator:
         ddhalf = np.gradient(dhalf, dt, axis=0)
         # c(φ) = a0 + Σ a_k cos 2πkφ + b_k sin 2πkφ = a0 + Re Σ (a_k − i·b_k) z^k with z = e^{i2πφ};
         # powers of z by repeated multiplication are far cheaper than 2K sin/cos per tick.
-        a0, a, b = coef[:, 0], coef[:, 1 : HARMONICS + 1], coef[:, HARMONICS + 1 :]
-        ab = a - 1j * b
+        # a − i·b assembled in place, one contiguous row per harmonic: ``a - 1j * b`` on the
+        # strided per-tick views, and then reading a column of it per harmonic, took ~3 ms a chunk.
+        a0 = coef[:, 0]
+        ab = np.empty((HARMONICS, n_ticks), np.complex128)
+        ab.real = coef[:, 1 : HARMONICS + 1].T
+        ab.imag = coef[:, HARMONICS + 1 :].T
+        np.negative(ab.imag, out=ab.imag)
         yield
         for leg in range(2):
             z = np.exp(2j * np.pi * phases[:, leg])
@@ -412,7 +451,7 @@ class IntentGenerator:
             ddc = np.zeros(n_ticks)
             for k in range(1, HARMONICS + 1):
                 zk = zk * z
-                term = ab[:, k - 1] * zk
+                term = ab[k - 1] * zk
                 w = 2.0 * np.pi * k
                 c += term.real
                 dc -= w * term.imag

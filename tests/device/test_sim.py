@@ -511,6 +511,28 @@ def test_compiled_noise_recursion_gives_the_row_loops_bits() -> None:
     assert x0[0] == 1.0  # the caller's grid row is not written
 
 
+def test_compiled_noise_interpolation_gives_numpy_s_bits() -> None:
+    """The grid's Catmull–Rom interpolation, compiled, is the numpy expression's bit for bit, at
+    the grid's ends (the neighbour two points on clamped to the last; OUNoise.at extends the grid
+    to one point past every time asked) and after the grid's start has been let go (``base``)."""
+    rng = np.random.default_rng(12)
+    for channels, points, base in ((1, 40, 0), (2, 300, 0), (3, 90, 57)):
+        g = rng.standard_normal((points, channels))
+        last = base + points - 1
+        x = np.concatenate(
+            ([base + 1.0, last - 1.25, last - 1.0], rng.uniform(base + 1, last - 1, 500))
+        )
+        if base == 0:
+            x = np.concatenate(([0.0, 0.5], x))  # the first point's left neighbour clamped
+        j = np.floor(x).astype(np.intp)
+        want = gait._catmull_rom_rows(g, j, x, base, last)
+        got = gait._catmull_rom_compiled(g, j, x, base, last)
+        assert got.shape == want.shape == (len(x), channels)
+        assert got.tobytes() == want.tobytes()
+        whole = j == x
+        np.testing.assert_array_equal(got[whole], g[j[whole] - base])  # it passes through points
+
+
 # --- the person's traits (device/sim/person.py)
 
 
