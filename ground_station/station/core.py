@@ -44,7 +44,7 @@ import msgspec
 import numpy as np
 
 from ground_station.recording import columns
-from ground_station.station.windowing import Context, Feed, Window
+from ground_station.station.windowing import STAGGER_S, Context, Feed, Window
 from ground_station.tuner.tuner import Tuner
 from shared import protocol
 from shared.config import StationConfig
@@ -334,6 +334,11 @@ class StationCore:
             self.tracks[device_id] = tr
             if tr.commands:
                 self._next_trial(tr)
+                assert tr.window is not None
+                tcfg = self.cfg.tuner
+                tr.window.extra_settle_s = (
+                    (len(self.tracks) - 1) * STAGGER_S % (tcfg.settle_s + tcfg.window_s)
+                )
         return tr
 
     def device_config(self, device_id: str, loop_hz: float) -> None:

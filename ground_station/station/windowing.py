@@ -32,6 +32,15 @@ _SWAP = int(Flag.SWAP)
 _ASSISTING = int(DeviceState.ASSISTING)
 
 
+STAGGER_S = 0.02
+"""How much longer the first window of each further device a station tunes settles than the one
+before (modulo settle + window): windows of devices that started together (a simulated fleet, a
+lab starting its devices at once) otherwise all end within ~50 ms, and the station, scoring and
+asking one after another (~5 ms each), made the last wait for the others: at 32 devices β round
+trip p99 up to 66 ms, by the device's place in that queue (docs/benchmarks.md, the fleet runs).
+Spaced by more than one window's work they do not wait, and their phases then keep apart."""
+
+
 class Feed(enum.Enum):
     """What one sample did to the window."""
 
@@ -83,6 +92,9 @@ class Window:
     instant, and Zenoh's route takes 50–75 ms to settle; round-trip statistics cover the tuning
     loop proper (window after window)."""
     phase: str = "wait"  # wait → settle → collect
+    extra_settle_s: float = 0.0
+    """Settling beyond ``settle_s``: a station's later devices' first windows, so that the
+    windows of devices that started together do not all end at once (:data:`STAGGER_S`)."""
     applied_t: float = 0.0
     fail_reason: str = ""
     q_left: list[float] = field(default_factory=list)
@@ -125,7 +137,7 @@ class Window:
         if self.fail_reason:
             return Feed.FAILED
         if self.phase == "settle":
-            if t - self.applied_t < cfg.settle_s:
+            if t - self.applied_t < cfg.settle_s + self.extra_settle_s:
                 return Feed.NOTHING
             self.phase = "collect"
         self.t.append(t)

@@ -4,6 +4,7 @@ commands, observing, a lost device), and its link over real Zenoh sessions in th
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from pathlib import Path
@@ -17,7 +18,7 @@ from ground_station.bench import samples
 from ground_station.station import features
 from ground_station.station.core import FIELDS, StationCore
 from ground_station.station.link import Station
-from ground_station.station.windowing import Window
+from ground_station.station.windowing import STAGGER_S, Window
 from shared import keys, protocol
 from shared.config import ControllerConfig, StationConfig, ZenohConfig
 from shared.protocol import DeviceState
@@ -218,6 +219,40 @@ def test_windows_are_the_devices_loop_rate(
         # Every window's end commanded the next trial's β, which the device then applied.
         assert len(out.commands) == len(out.windows) + 1
         assert core.device_summary(tr)["windows_scored"] == len(scored)
+    finally:
+        core.close()
+
+
+def test_devices_that_start_together_have_their_windows_end_apart(tmp_path: Path) -> None:
+    """Four devices started on the same tick, batch for batch: the first device's windows are a
+    lone device's (settle_s), each further device's first window settles STAGGER_S longer than
+    the one before, later windows settle settle_s again, so their windows keep ending apart
+    rather than all at once (where the station scored them one after another)."""
+    core, out, clock = tuning_core(tmp_path)
+    devs = [Walker(500.0, device_id=f"exo{i}") for i in range(1, 5)]
+    by_id = {d.device_id: d for d in devs}
+    cfg = StationConfig().tuner
+    applied = 0
+    try:
+        for d in devs:
+            core.device_config(d.device_id, 500.0)
+        for _ in range(round(9.0 * 500.0 / 10)):
+            for d in devs:
+                core.telemetry(d.batch(clock))
+            for dev_id, cmd in out.commands[applied:]:
+                by_id[dev_id].apply(cmd)
+            applied = len(out.commands)
+        ends: dict[str, list[float]] = {d.device_id: [] for d in devs}
+        for k, d in enumerate(devs):
+            mine = [w for rec, w in out.windows if rec.device_id == d.device_id]
+            assert len(mine) >= 3, (d.device_id, len(mine))
+            settles = [w.t[0] - w.applied_t for w in mine]
+            assert settles[0] == pytest.approx(cfg.settle_s + k * STAGGER_S, abs=1.01 / 500.0)
+            assert settles[1:] == pytest.approx([cfg.settle_s] * (len(mine) - 1), abs=1.01 / 500)
+            ends[d.device_id] = [w.t[-1] for w in mine]
+        for i in range(3):  # window by window, the devices' ends stay STAGGER_S apart
+            at = sorted(e[i] for e in ends.values())
+            assert min(b - a for a, b in itertools.pairwise(at)) >= STAGGER_S - 0.0021
     finally:
         core.close()
 
