@@ -44,6 +44,7 @@ import msgspec
 import numpy as np
 
 from ground_station.recording import columns
+from ground_station.station.syncer import JournalSyncer
 from ground_station.station.windowing import STAGGER_S, Context, Feed, Window
 from ground_station.tuner.tuner import Tuner
 from shared import protocol
@@ -75,8 +76,9 @@ from the end of the one before:
 ``close``: the window's last sample on the device → the station finds the window full (the
 device's batching, the link, the station's queue); ``score``: its features and objective
 (paper §II-B); ``tell``: the tuner told; ``ask``: the next β asked; ``publish``: the command
-encoded and handed to Zenoh; ``journal``: the study's one fsync, after the publication
-(:meth:`~ground_station.tuner.tuner.Tuner.sync`: beside the command's flight, not before it);
+encoded and handed to Zenoh; ``journal``: publication → the study durable (its one fsync,
+:meth:`~ground_station.tuner.tuner.Tuner.sync`: beside the command's flight, not before it; the
+live station's on a thread of its own, :mod:`ground_station.station.syncer`);
 ``deliver``: publication → the device tick that applied it (transport, then the wait for the
 device's next tick: its command drain runs once per tick); ``report``: that tick → the station
 receives the batch showing it (the device's batching, the link). ``close``, ``deliver`` and
@@ -296,9 +298,13 @@ class StationCore:
         keep_telemetry: bool = True,
         observe: bool = False,
         open_tuner: Callable[[str], Tuner] | None = None,
+        background_sync: bool = False,
     ) -> None:
         """``open_tuner(device_id)``: the tuner of a newly seen device (default: the station's
-        study for (device, ``cfg.user_id``) with ``cfg.tuner``); unused when ``observe``."""
+        study for (device, ``cfg.user_id``) with ``cfg.tuner``); unused when ``observe``.
+        ``background_sync``: each window's journal fsync on a thread of its own
+        (:class:`~ground_station.station.syncer.JournalSyncer`, the live station), not on the
+        caller's (the offline evaluation, unpaced, and the tests of the core)."""
         self.cfg = cfg
         self.outbox = outbox
         self.study_dir = study_dir
@@ -311,6 +317,7 @@ class StationCore:
         self.epoch = time.time_ns() // 1000
         self.cmd_seq = 0
         self.tracks: dict[str, DeviceTrack] = {}
+        self.syncer = JournalSyncer(clock) if background_sync and not observe else None
 
     # --- devices ---------------------------------------------------------------------------
 
@@ -373,9 +380,18 @@ class StationCore:
         sent = self.clock()
         if origin is not None and told is not None:
             tr.flight = _Flight(self.cmd_seq, origin, told, now, sent)
-        tr.tuner.sync()
-        tr.stages_s["journal"].append(self.clock() - sent)
+        if self.syncer is not None:
+            self.syncer.submit(tr.device_id, tr.tuner, sent)
+        else:
+            tr.tuner.sync()
+            tr.stages_s["journal"].append(self.clock() - sent)
         return published
+
+    def _synced(self) -> None:
+        """The journal stages of the fsyncs the syncer has done since the last call."""
+        if self.syncer is not None:
+            for device_id, seconds in self.syncer.finished():
+                self.tracks[device_id].stages_s["journal"].append(seconds)
 
     def _publish_beta(self, tr: DeviceTrack, after_s: float | None = None) -> None:
         w = tr.window
@@ -477,6 +493,7 @@ class StationCore:
     def telemetry(self, b: protocol.TelemetryBatch) -> None:
         """One decoded batch of a wanted device (the link has checked it is that device's)."""
         now = self.clock()
+        self._synced()
         tr = self.track(b.device_id)
         gap = tr.last_seq and b.seq != tr.last_seq + 1
         # Lateness against the fastest arrival so far: the two monotonic clocks need not be
@@ -675,6 +692,7 @@ class StationCore:
         )
 
     def device_summary(self, tr: DeviceTrack) -> dict[str, Any]:
+        self._synced()
         best = tr.tuner.best() if tr.tuner else None
         return {
             "samples_received": tr.samples,
@@ -705,6 +723,9 @@ class StationCore:
         return {dev: columns.concatenate(tr.store) for dev, tr in self.tracks.items() if tr.store}
 
     def close(self) -> None:
+        if self.syncer is not None:
+            self.syncer.close()  # the syncs handed over are done before the tuners close
+            self._synced()
         for tr in self.tracks.values():
             if tr.tuner is not None:
                 tr.tuner.close()

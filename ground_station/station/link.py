@@ -116,7 +116,7 @@ class Station:
         """Rerun: handed every accepted message; it only enqueues (ground_station.viewer.live)."""
         self.core = StationCore(
             cfg, self, study_dir=study_dir, clock=clock, keep_telemetry=keep_telemetry,
-            observe=observe,
+            observe=observe, background_sync=True,
         )  # fmt: skip
         self.rejected: dict[str, int] = {}
         self.unrecovered: dict[str, int] = {}

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -74,10 +76,13 @@ def test_every_gap_is_counted_and_bad_telemetry_rejected(tmp_path: Path) -> None
         # The station asked its tuner for a first β and published it for the device.
         assert tr.window is not None
         assert 1.0 <= tr.window.beta <= 2.5
-        # Its journal is fsynced once, after the β went out, not per record before it.
+        # Its journal is fsynced once, after the β went out, not per record before it (by the
+        # station's syncer thread, off its loop).
         assert tr.tuner is not None
         assert tr.tuner._defer_sync
-        assert not tr.tuner._journal.unsynced
+        assert station.core.syncer is not None
+        tuner = tr.tuner
+        wait_for("the journal fsynced", lambda: not tuner._journal.unsynced, 10.0)
         # The device's loop rate is its configuration's, asked for when it appeared.
         wait_for("the configuration", lambda: station.poll() >= 0 and tr.rate.configured, 10.0)
         assert tr.rate.hz == 1000.0
@@ -183,6 +188,54 @@ def test_core_counts_gaps_and_publishes_first_beta_before_syncing(tmp_path: Path
         assert not tr.tuner._journal.unsynced
     finally:
         core.close()
+
+
+def test_a_slow_journal_fsync_does_not_hold_up_the_station(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With the syncer (the live station's), the fsync after a β is published runs on its own
+    thread: while it is stuck (a disk stalling for seconds) the station goes on taking in the
+    device's telemetry and filling its window; once the disk answers, the journal is durable,
+    the stage counts the time it was stuck, and tuning goes on."""
+    gate = threading.Event()
+    real_fsync = os.fsync
+
+    def stuck_on_the_syncer(fd: int) -> None:
+        if threading.current_thread().name == "negdamp-journal-sync":
+            assert gate.wait(30.0), "the test never released the disk"
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", stuck_on_the_syncer)
+    core, out, clock = tuning_core(tmp_path, background_sync=True)
+    assert core.syncer is not None
+    dev = Walker(500.0)
+    try:
+        walk(core, out, dev, clock, 1.0)  # the first β goes out; its fsync sticks
+        tr = core.tracks["exo9"]
+        assert tr.tuner is not None
+        assert tr.window is not None
+        assert tr.batches == 50  # every batch of that second taken in meanwhile
+        assert tr.window.phase == "collect"
+        assert len(tr.window.t) > 0
+        assert tr.tuner._journal.unsynced
+        assert len(tr.stages_s["journal"]) == 0
+        published, released = out.commands[0][1].t_mono_s, clock.t
+        gate.set()
+        core.syncer.wait()
+        assert not tr.tuner._journal.unsynced
+        walk(core, out, dev, clock, 4.0)
+        assert tr.windows_scored >= 1
+        assert len(out.commands) >= 2
+        stages = tr.stages_s["journal"].values()
+        assert len(stages) >= 1
+        # Publication → durable: at least the time the disk was stuck (the core's clock).
+        assert released - published > 0.9
+        assert stages[0] >= released - published
+        assert core.syncer.failures == 0
+    finally:
+        gate.set()
+        core.close()
+    assert not core.syncer._thread.is_alive()
 
 
 @pytest.mark.parametrize("configured", [True, False])
