@@ -381,6 +381,7 @@ class StationCore:
         if origin is not None and told is not None:
             tr.flight = _Flight(self.cmd_seq, origin, told, now, sent)
         if self.syncer is not None:
+            self._synced()  # once a window, not per batch: the stages only need to be there
             self.syncer.submit(tr.device_id, tr.tuner, sent)
         else:
             tr.tuner.sync()
@@ -493,7 +494,6 @@ class StationCore:
     def telemetry(self, b: protocol.TelemetryBatch) -> None:
         """One decoded batch of a wanted device (the link has checked it is that device's)."""
         now = self.clock()
-        self._synced()
         tr = self.track(b.device_id)
         gap = tr.last_seq and b.seq != tr.last_seq + 1
         # Lateness against the fastest arrival so far: the two monotonic clocks need not be
