@@ -364,7 +364,14 @@ def test_a_wall_clock_jump_changes_nothing(
     assert np.all(np.diff(t_mono) > 0.0), figures
     assert t_start < t_mono[0], (t_start, t_mono[0])
     assert t_mono[-1] < t_end, (t_mono[-1], t_end)
-    assert float(loop_t0.max() - loop_t0.min()) < 1e-3, figures
+    # A batch's t_mono_s is the time it was handed over: the tick of its last sample, except
+    # the partial batches flushed after the loop ends and after the shutdown ticks, which go a
+    # little later (1.1 ms measured, 2026-12-22). Every other batch gives the loop's start to
+    # the rounding; none is before it, none is off by the hour.
+    off = loop_t0 - float(np.median(loop_t0))
+    assert np.count_nonzero(np.abs(off) > 1e-6) <= 2, figures
+    assert off.min() > -1e-6, figures
+    assert off.max() < 0.05, figures
     # The recorder's log times advance with the monotonic clocks, as a replay (which paces and
     # selects by log time) and MCAP tools (which order by it) need: from one batch to the next,
     # within a batch's latency (the history recovered at the start comes in a burst: a lag of up
