@@ -107,6 +107,8 @@ def _view_args(view: live.Options, truth: Path | None) -> list[str]:
         view.memory_limit,
         "--rerun-window",
         str(view.window_s),
+        "--rerun-roll",
+        "0" if view.roll_s is None else f"{view.roll_s / 60.0:g}",
     ]
 
 

@@ -15,6 +15,7 @@ from ground_station.bench.fleet import bench_fleet
 from ground_station.bench.fuzz_bench import bench_fuzz
 from ground_station.bench.recording import bench_recording
 from ground_station.bench.rerun import bench_rerun
+from ground_station.bench.rerun_memory import bench_rerun_memory
 from ground_station.bench.soak import bench_soak
 from ground_station.bench.station_scale import bench_station
 from ground_station.bench.system import bench_system
@@ -31,6 +32,7 @@ BENCHMARKS: dict[str, Callable[[int], BenchResult | list[BenchResult]]] = {
     "system": bench_system,
     "recording": bench_recording,
     "rerun": bench_rerun,
+    "rerun-memory": bench_rerun_memory,
     "fleet": bench_fleet,
     "station": bench_station,
     "fuzz": bench_fuzz,

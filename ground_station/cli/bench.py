@@ -21,6 +21,7 @@ NAMES = (
     "system",
     "recording",
     "rerun",
+    "rerun-memory",
     "fleet",
     "station",
     "fuzz",

@@ -276,7 +276,12 @@ def run(args: argparse.Namespace) -> int:
     view = plan.view
     if view.mode is live.Mode.SAVE and view.path is not None and view.path.exists():
         summary["rerun"] = str(view.path)
-        lines.append(f"Rerun recording {view.path}: open it with  rerun {view.path}")
+        files = live.parts(view.path)
+        if len(files) > 1:
+            summary["rerun_parts"] = [str(f) for f in files]
+        lines.append(
+            f"Rerun recording {view.path}: open it with  rerun {' '.join(map(str, files))}"
+        )
     write_json(plan.out / "summary.json", summary)
     write_json(args.json, summary)
     _say(format_summary(summary))

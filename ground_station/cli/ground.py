@@ -118,9 +118,11 @@ def run(args: argparse.Namespace) -> int:
 
     served = process.serve(cfg, opts)
     if opts.view.mode is live.Mode.SAVE:
+        files = served.summary.get("rerun", {}).get("files") or [str(opts.view.path)]
         print(
-            f"negdamp ground: Rerun recording {opts.view.path} (open it with: rerun "
-            f"{opts.view.path})",
+            f"negdamp ground: Rerun recording {opts.view.path}"
+            + (f" in {len(files)} parts" if len(files) > 1 else "")
+            + f" (open it with: rerun {' '.join(files)})",
             file=sys.stderr,
         )
     for dev, d in served.summary["devices"].items():

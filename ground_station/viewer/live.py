@@ -36,7 +36,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import glob
 import logging
+import math
 import os
 import queue
 import socket
@@ -73,6 +75,25 @@ TRUE_BEST_LABEL = "true best β (simulator ground truth)"
 STATE_NAMES = {s.value: s.name.lower() for s in protocol.DeviceState}
 
 
+ROLL_S = 600.0
+"""Default length of one part of a saved session (``--rerun-roll``, minutes × 60)."""
+
+
+def part_path(path: Path, k: int) -> Path:
+    """Part ``k`` (1-based) of a saved session: ``FILE.rrd``, then ``FILE-002.rrd``, …"""
+    return path if k == 1 else path.with_name(f"{path.stem}-{k:03d}{path.suffix}")
+
+
+def parts(path: Path) -> list[Path]:
+    """The parts of a saved session that exist, in order (``path`` first)."""
+    out = []
+    k = 1
+    while part_path(path, k).exists():
+        out.append(part_path(path, k))
+        k += 1
+    return out
+
+
 class Mode(enum.StrEnum):
     SPAWN = "spawn"
     """The native viewer (needs a display)."""
@@ -97,6 +118,10 @@ class Options:
     truth: tuple[tuple[str, float], ...] = ()
     """Per terrain, the simulated subject's true best β (simulator ground truth, the demo's
     ``true_best_beta.json``): drawn beside the tuned β. Only the viewer is given it."""
+    roll_s: float | None = ROLL_S
+    """Saving: start the next part of the file (:func:`part_path`) after this long; ``None``
+    never. Rerun keeps an index entry for every chunk of an open file until it closes, so one
+    file over a lab day grows the station's memory all day (docs/monitoring.md)."""
 
 
 def has_display() -> bool:
@@ -121,6 +146,14 @@ def add_arguments(parser: Any, headless_default: str) -> None:
         "--rerun-window", type=float, default=10.0, help="seconds shown in the live panels (10)"
     )
     parser.add_argument(
+        "--rerun-roll",
+        type=float,
+        default=ROLL_S / 60.0,
+        metavar="MINUTES",
+        help="save: start the next part of the file (FILE-002.rrd, …) every MINUTES, so that a "
+        f"long session's memory stays bounded; 0 never (default {ROLL_S / 60.0:g})",
+    )
+    parser.add_argument(
         "--rerun-truth",
         metavar="FILE.json",
         help="a true_best_beta.json (negdamp demo writes it): the simulated subject's true best β "
@@ -141,6 +174,12 @@ def _load_truth(path: str | None) -> tuple[tuple[str, float], ...]:
         raise NegdampError(f"--rerun-truth {path}: not a true best β file ({exc})") from None
 
 
+def _roll_s(minutes: float) -> float | None:
+    if not math.isfinite(minutes) or minutes < 0:
+        raise NegdampError(f"--rerun-roll must be minutes ≥ 0 (0: never), got {minutes:g}")
+    return None if minutes == 0 else 60.0 * minutes
+
+
 def options_from_args(args: Any, headless: Options) -> Options:
     """Parse ``--rerun``; ``headless`` is used when it is absent and there is no display."""
     words: list[str] | None = args.rerun
@@ -150,6 +189,7 @@ def options_from_args(args: Any, headless: Options) -> Options:
         "memory_limit": args.rerun_memory,
         "window_s": args.rerun_window,
         "truth": _load_truth(getattr(args, "rerun_truth", None)),
+        "roll_s": _roll_s(getattr(args, "rerun_roll", ROLL_S / 60.0)),
     }
     for name, flag in (("grpc_port", "--rerun-port"), ("web_port", "--rerun-web-port")):
         if not 0 < common[name] < 65536:
@@ -240,6 +280,10 @@ class Stats:
     send_calls: int = 0
     cpu_s: float = 0.0
     """CPU time of the Rerun thread."""
+    layouts_sent: int = 0
+    """Blueprints sent: one per flush at which devices had appeared (:meth:`_send_layout`)."""
+    files: list[str] = dataclasses.field(default_factory=list)
+    """Saving: the parts written, in order (one unless the session outlasted ``roll_s``)."""
 
 
 class LiveView:
@@ -276,6 +320,7 @@ class LiveView:
         self.url: str | None = None
         self.devices: dict[str, _Device] = {}
         self._styled_paths: set[str] = set()
+        self._layout_due = False
         self._q: queue.Queue[tuple[str, Any] | None] = queue.Queue(max_queue)
         # Saving, Rerun's own batcher (what ``rr.log`` of status and windows goes through) flushes
         # on the same period, not on its file-sink default of 200 ms: every chunk it makes costs
@@ -291,6 +336,7 @@ class LiveView:
             APP_ID, recording_id=recording_id or str(uuid.uuid4()), batcher_config=batcher
         )
         self._open_sink(on_url)
+        self._part_since = clock()
         self._thread = threading.Thread(target=self._run, name="rerun", daemon=True)
         if autostart:
             self.start()
@@ -308,7 +354,13 @@ class LiveView:
                 o.path.touch()
             except OSError as exc:
                 raise NegdampError(f"cannot write {o.path}: {exc.strerror}") from None
+            # Saving to FILE.rrd replaces that session whole: parts an earlier, longer session
+            # left there (FILE-002.rrd, …) would otherwise read as this one's.
+            for stale in o.path.parent.glob(f"{glob.escape(o.path.stem)}-[0-9][0-9][0-9]*.rrd"):
+                with contextlib.suppress(OSError):
+                    stale.unlink()
             self.rec.save(o.path)
+            self.stats.files.append(str(o.path))
         elif o.mode is Mode.SPAWN:
             # The viewer of the pinned rerun-sdk sits beside this interpreter (the venv's bin),
             # which need not be on PATH.
@@ -429,11 +481,20 @@ class LiveView:
         d = self.devices.get(device_id)
         if d is None:
             d = self.devices[device_id] = _Device()
-            # A new device: the layout gets its tab.
-            self.rec.send_blueprint(
-                blueprint(sorted(self.devices), self.opts.window_s), make_default=True
-            )
+            # A new device: the layout gets its tab, at the next flush (_send_layout).
+            self._layout_due = True
         return d
+
+    def _send_layout(self) -> None:
+        """The layout with a tab per device known, once for all the devices that appeared since
+        the last: in rerun-sdk 0.41 every ``send_blueprint`` keeps its size in memory for good
+        (~1 MB for one device's tab, more with each tab), so 64 devices appearing one after the
+        other, each sending the whole layout again, had grown the station by 720 MB."""
+        self._layout_due = False
+        self.stats.layouts_sent += 1
+        self.rec.send_blueprint(
+            blueprint(sorted(self.devices), self.opts.window_s), make_default=True
+        )
 
     def _handle(self, kind: str, msg: Any) -> None:
         t0 = time.thread_time()
@@ -544,11 +605,37 @@ class LiveView:
     def _flush_all(self) -> None:
         t0 = time.thread_time()
         behind = self._q.qsize() > self._q.maxsize // 2 and not self.blocking
+        if self._layout_due:
+            self._send_layout()
+        roll = self.opts.roll_s
+        if (
+            roll is not None
+            and self.opts.mode is Mode.SAVE
+            and self.clock() - self._part_since >= roll
+            and any(d.pending for d in self.devices.values())
+        ):  # a part begins with samples: none is left holding only the layout
+            self._next_part()
         for dev, d in self.devices.items():
             if d.pending:
                 self._flush(dev, d, behind)
         self.stats.flushes += 1
         self.stats.cpu_s += time.thread_time() - t0
+
+    def _next_part(self) -> None:
+        """End this part of the saved session and go on in the next (same recording id: the
+        viewer given all the parts shows one session, in the layout the first part holds). The
+        series' names and colours are logged again, so that each part also reads on its own.
+        The layout is not sent again: in rerun-sdk 0.41 every ``send_blueprint`` keeps ~1 MB of
+        the station's memory for good (measured: 120 sends, +126 MB; docs/monitoring.md)."""
+        assert self.opts.path is not None
+        self.rec.flush()
+        nxt = part_path(self.opts.path, len(self.stats.files) + 1)
+        self.rec.save(nxt)
+        self.stats.files.append(str(nxt))
+        self._part_since = self.clock()
+        self._styled_paths.clear()
+        for d in self.devices.values():
+            d.styled = False
 
     def _flush(self, dev: str, d: _Device, behind: bool) -> None:
         rr = self.rr

@@ -69,6 +69,77 @@ def test_blocking_view_loses_nothing(tmp_path: Path) -> None:
     assert angle.tick.tolist() == list(range(500))
 
 
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_a_long_saved_session_goes_on_in_parts_that_each_open_alone(tmp_path: Path) -> None:
+    import rerun.chunk as rc  # noqa: PLC0415
+
+    bs = _batches(30)
+    stale = tmp_path / "v-004.rrd"  # an earlier, longer session's part: not this session's
+    stale.write_bytes(b"old")
+    (tmp_path / "v-002.rrd").write_bytes(b"old")
+    clock = _Clock()
+    opts = live.Options(live.Mode.SAVE, path=tmp_path / "v.rrd", roll_s=60.0)
+    view = live.LiveView(opts, flush_s=1.0, clock=clock, autostart=False)
+    assert not stale.exists()
+    for third in range(3):
+        for b in bs[10 * third : 10 * third + 10]:
+            view.process_now("telemetry", b)
+        view.flush_now()
+        clock.t += 59.0  # not yet a part's length: the next flush stays in this part
+        view.flush_now()
+        clock.t += 2.0
+    view.flush_now()  # nothing pending: no part is begun that would hold only the layout
+    view.start()
+    stats = view.close()
+    files = [tmp_path / "v.rrd", tmp_path / "v-002.rrd", tmp_path / "v-003.rrd"]
+    assert stats.files == [str(f) for f in files]
+    assert live.parts(tmp_path / "v.rrd") == files
+    assert not (tmp_path / "v-004.rrd").exists()
+    ids = set()
+    for k, f in enumerate(files):
+        got = read_rrd(f)  # each part alone: its samples and its series' names and colours
+        angle = got.entities["device/exo1/angle"]
+        assert angle.tick is not None
+        assert angle.tick.tolist() == list(range(100 * k, 100 * k + 100))
+        # The layout, once, in the first part (each send_blueprint costs memory for good).
+        assert bool(got.views) == (k == 0), got.views
+        reader = rc.RrdReader(f)
+        (store,) = reader.recordings()
+        ids.add(store.recording_id)
+        static = {c.entity_path for c in reader.stream(store=store).to_chunks() if c.is_static}
+        assert "/device/exo1/angle" in static, static
+    assert len(ids) == 1  # one session: the viewer given every part shows it as one
+    assert stats.layouts_sent == 1
+
+
+def test_devices_that_appear_together_get_one_layout_with_a_tab_each(tmp_path: Path) -> None:
+    import msgspec  # noqa: PLC0415
+
+    bs = _batches(2)
+    opts = live.Options(live.Mode.SAVE, path=tmp_path / "v.rrd")
+    view = live.LiveView(opts, flush_s=1.0, autostart=False)
+    for dev in ("exo1", "exo2", "exo3"):
+        view.process_now("telemetry", msgspec.structs.replace(bs[0], device_id=dev))
+    view.flush_now()
+    view.process_now("telemetry", msgspec.structs.replace(bs[1], device_id="exo2"))
+    view.flush_now()  # no device is new: no layout sent again
+    view.process_now("telemetry", msgspec.structs.replace(bs[0], device_id="exo4"))
+    view.flush_now()  # a late device: the layout again, with its tab
+    view.start()
+    stats = view.close()
+    assert stats.layouts_sent == 2
+    origins = {origin for _, _, origin in read_rrd(opts.path).views}  # type: ignore[arg-type]
+    for dev in ("exo1", "exo2", "exo3", "exo4"):
+        assert any(dev in o for o in origins), origins
+
+
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
@@ -78,6 +149,8 @@ def test_blocking_view_loses_nothing(tmp_path: Path) -> None:
         (["ground", "--rerun", "off", "x"], "takes no further argument"),
         (["demo", "--rerun-port", "0"], "--rerun-port must be a port"),
         (["demo", "--rerun-window", "-1"], "--rerun-window must be positive"),
+        (["ground", "--rerun-roll", "-1"], "--rerun-roll must be minutes ≥ 0 (0: never), got -1"),
+        (["demo", "--rerun-roll", "nan"], "--rerun-roll must be minutes ≥ 0"),
     ],
 )
 def test_bad_rerun_options_are_clear_errors(args: list[str], needle: str, tmp_path: Path) -> None:
