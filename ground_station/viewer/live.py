@@ -36,7 +36,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
-import glob
 import logging
 import math
 import os
@@ -354,9 +353,10 @@ class LiveView:
                 o.path.touch()
             except OSError as exc:
                 raise NegdampError(f"cannot write {o.path}: {exc.strerror}") from None
-            # Saving to FILE.rrd replaces that session whole: parts an earlier, longer session
-            # left there (FILE-002.rrd, …) would otherwise read as this one's.
-            for stale in o.path.parent.glob(f"{glob.escape(o.path.stem)}-[0-9][0-9][0-9]*.rrd"):
+            # Saving to FILE.rrd replaces that session whole: the parts an earlier, longer
+            # session left there (FILE-002.rrd, FILE-003.rrd, … while they follow on) would
+            # otherwise read as this one's. Other files are not touched.
+            for stale in parts(o.path)[1:]:
                 with contextlib.suppress(OSError):
                     stale.unlink()
             self.rec.save(o.path)

@@ -81,13 +81,15 @@ def test_a_long_saved_session_goes_on_in_parts_that_each_open_alone(tmp_path: Pa
     import rerun.chunk as rc  # noqa: PLC0415
 
     bs = _batches(30)
-    stale = tmp_path / "v-004.rrd"  # an earlier, longer session's part: not this session's
-    stale.write_bytes(b"old")
-    (tmp_path / "v-002.rrd").write_bytes(b"old")
+    for name in ("v-002.rrd", "v-003.rrd", "v-004.rrd"):  # an earlier, longer session's parts
+        (tmp_path / name).write_bytes(b"old")
+    mine = tmp_path / "v-2024.rrd"  # not a part: never touched
+    mine.write_bytes(b"mine")
     clock = _Clock()
     opts = live.Options(live.Mode.SAVE, path=tmp_path / "v.rrd", roll_s=60.0)
     view = live.LiveView(opts, flush_s=1.0, clock=clock, autostart=False)
-    assert not stale.exists()
+    assert not any((tmp_path / f"v-00{k}.rrd").exists() for k in (2, 3, 4))
+    assert mine.read_bytes() == b"mine"
     for third in range(3):
         for b in bs[10 * third : 10 * third + 10]:
             view.process_now("telemetry", b)
@@ -102,6 +104,7 @@ def test_a_long_saved_session_goes_on_in_parts_that_each_open_alone(tmp_path: Pa
     assert stats.files == [str(f) for f in files]
     assert live.parts(tmp_path / "v.rrd") == files
     assert not (tmp_path / "v-004.rrd").exists()
+    assert mine.read_bytes() == b"mine"
     ids = set()
     for k, f in enumerate(files):
         got = read_rrd(f)  # each part alone: its samples and its series' names and colours
