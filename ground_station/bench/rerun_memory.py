@@ -47,18 +47,19 @@ def run_view(roll_s: float | None, minutes: int) -> dict[str, object]:
     """``minutes`` of one device's view saving (in this process): the resident set each minute."""
     import msgspec  # noqa: PLC0415
 
+    from device.timing import FakeClock  # noqa: PLC0415
     from ground_station.bench.common import session_batches  # noqa: PLC0415
     from ground_station.bench.rerun import _status, _window  # noqa: PLC0415
     from ground_station.viewer.live import LiveView, Mode, Options  # noqa: PLC0415
     from shared import protocol  # noqa: PLC0415
 
     minute = [protocol.TELEMETRY.decode(b) for b in session_batches(60.0)]
-    now = [0.0]
+    clock = FakeClock()
     with tempfile.TemporaryDirectory(prefix="negdamp-bench-rrmem-") as tmp:
         view = LiveView(
             Options(Mode.SAVE, path=Path(tmp) / "s.rrd", roll_s=roll_s),
             flush_s=5.0,
-            clock=lambda: now[0],
+            clock=clock.now,
             autostart=False,
         )
         rss, i = [], 0
@@ -79,7 +80,7 @@ def run_view(roll_s: float | None, minutes: int) -> dict[str, object]:
                 if i % 100 == 0:
                     view.process_now("window", _window(i // 100, shifted))
                 if i % per_flush == 0:
-                    now[0] += 5.0
+                    clock.advance(5.0)
                     view.flush_now()
             rss.append(_rss_mb())
         view.flush_now()

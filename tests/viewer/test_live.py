@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from device.sim.runner import simulate
+from device.timing import FakeClock
 from ground_station.recording.reader import batches_from_run
 from ground_station.viewer import live
 from ground_station.viewer.rrd import read_rrd
@@ -69,14 +70,6 @@ def test_blocking_view_loses_nothing(tmp_path: Path) -> None:
     assert angle.tick.tolist() == list(range(500))
 
 
-class _Clock:
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 def test_a_long_saved_session_goes_on_in_parts_that_each_open_alone(tmp_path: Path) -> None:
     import rerun.chunk as rc  # noqa: PLC0415
 
@@ -85,18 +78,18 @@ def test_a_long_saved_session_goes_on_in_parts_that_each_open_alone(tmp_path: Pa
         (tmp_path / name).write_bytes(b"old")
     mine = tmp_path / "v-2024.rrd"  # not a part: never touched
     mine.write_bytes(b"mine")
-    clock = _Clock()
+    clock = FakeClock(100.0)
     opts = live.Options(live.Mode.SAVE, path=tmp_path / "v.rrd", roll_s=60.0)
-    view = live.LiveView(opts, flush_s=1.0, clock=clock, autostart=False)
+    view = live.LiveView(opts, flush_s=1.0, clock=clock.now, autostart=False)
     assert not any((tmp_path / f"v-00{k}.rrd").exists() for k in (2, 3, 4))
     assert mine.read_bytes() == b"mine"
     for third in range(3):
         for b in bs[10 * third : 10 * third + 10]:
             view.process_now("telemetry", b)
         view.flush_now()
-        clock.t += 59.0  # not yet a part's length: the next flush stays in this part
+        clock.advance(59.0)  # not yet a part's length: the next flush stays in this part
         view.flush_now()
-        clock.t += 2.0
+        clock.advance(2.0)
     view.flush_now()  # nothing pending: no part is begun that would hold only the layout
     view.start()
     stats = view.close()
