@@ -28,6 +28,8 @@ VARIANT_NAMES = (
     "context-model",
     "context-r2",
     "context-r3",
+    "context-radius2",
+    "context-radius3",
     "context-diff",
     "random",
     "fixed",

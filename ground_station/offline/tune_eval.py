@@ -163,6 +163,14 @@ VARIANTS: dict[str, Variant] = {
             )
             for radius in (2.0, 3.0)
         ),
+        *(
+            _context(
+                f"context-radius{radius:g}",
+                f"the default, neighbours within {radius:g} gait units (else ±0.5 around them)",
+                context_radius=radius,
+            )
+            for radius in (2.0, 3.0)
+        ),
         _context(
             "context-diff",
             "the paper's start: 2.3, 1.0, 2.5, then ±0.1 around the best of f's changes "

@@ -90,7 +90,9 @@ class McapSink:
             self._f: IO[bytes] = path.open("wb")
         except OSError as exc:
             raise NegdampError(f"cannot record to {path}: {exc.strerror}") from None
-        self._w: Writer = packed_writer(self._f, chunk_size=chunk_bytes)
+        # The chunk index waits for the summary in a temporary file beside the recording: an
+        # open recording's memory does not grow with its length.
+        self._w: Writer = packed_writer(self._f, chunk_size=chunk_bytes, spill_dir=path.parent)
         self._w.start(profile="", library=f"negdamp {VERSION}")
         self._w.add_metadata("session", metadata)
         self._schemas: dict[str, int] = {}
@@ -178,8 +180,11 @@ class McapSink:
             self._last_flush = now
 
     def close(self) -> None:
-        self._w.finish()
-        self._f.close()
+        try:
+            self._w.finish()
+        finally:
+            chunk_indexes(self._w).close()  # the spill file, even when finishing failed
+            self._f.close()
 
 
 def _publish_time_ns(payload: bytes, msg: msgspec.Struct | None = None) -> int:

@@ -5,6 +5,7 @@ writes with its own list, and an open recording's index must take a fraction of 
 from __future__ import annotations
 
 import io
+import tempfile
 import tracemalloc
 from pathlib import Path
 from typing import IO, cast
@@ -35,11 +36,17 @@ def _write(w: Writer, chunks: int) -> None:
     w.finish()
 
 
-def test_the_file_is_byte_for_byte_the_librarys_own() -> None:
-    plain, packed = io.BytesIO(), io.BytesIO()
+def test_the_file_is_byte_for_byte_the_librarys_own(tmp_path: Path) -> None:
+    plain, packed, spilled = io.BytesIO(), io.BytesIO(), io.BytesIO()
     _write(Writer(plain, chunk_size=1 << 20, compression=CompressionType.ZSTD), 200)
     _write(packed_writer(packed, chunk_size=1 << 20), 200)
+    # 200 chunks of ~130 bytes: more than one spill buffer, so records cross its writes.
+    _write(packed_writer(spilled, chunk_size=1 << 20, spill_dir=tmp_path), 700)
     assert packed.getvalue() == plain.getvalue()
+    plain = io.BytesIO()
+    _write(Writer(plain, chunk_size=1 << 20, compression=CompressionType.ZSTD), 700)
+    assert spilled.getvalue() == plain.getvalue()
+    assert list(tmp_path.iterdir()) == []  # the spill file had no name, and is gone
     packed.seek(0)
     summary = make_reader(packed).get_summary()
     assert summary is not None
@@ -88,6 +95,13 @@ def test_an_open_recording_keeps_a_fraction_of_the_librarys_index_in_memory() ->
     packed = traced(packed_writer(cast(IO[bytes], _Discard()), chunk_size=1 << 20), n) / n
     assert packed < 200, f"{packed:.0f} bytes a chunk"
     assert packed < plain / 3, f"packed {packed:.0f} against the library's {plain:.0f} a chunk"
+    with tempfile.TemporaryDirectory() as d:
+        w = packed_writer(cast(IO[bytes], _Discard()), chunk_size=1 << 20, spill_dir=Path(d))
+        spilled = traced(w, n) / n
+        chunk_indexes(w).close()
+    # On disk, what stays in memory is at most the spill buffer (64 KB), however many chunks:
+    # the in-memory index of these 2 000 holds ~230 KB.
+    assert spilled * n < 80 * 1024, f"spilled: {spilled * n / 1024:.0f} KB in memory"
 
 
 def test_the_recorder_writes_through_the_packed_index(tmp_path: Path) -> None:
@@ -101,7 +115,10 @@ def test_the_recorder_writes_through_the_packed_index(tmp_path: Path) -> None:
     for b in batches:
         now[0] += 0.02
         sink.write("negdamp/exo1/telemetry", protocol.TELEMETRY.encode(b), 1, 0)
+    # The index waits on disk in a file with no name: the folder shows the recording alone.
+    assert [p.name for p in tmp_path.iterdir()] == ["s.mcap"]
     sink.close()
+    assert [p.name for p in tmp_path.iterdir()] == ["s.mcap"]
     # A chunk closed at every flush (3 s of batches at 0.5 s), the first at once.
     assert len(index) == sink.chunks == round(3.0 / FLUSH_INTERVAL_S) + 1
     with path.open("rb") as f:
