@@ -301,6 +301,12 @@ class TunerConfig(_Config, frozen=True):
     """``context`` with a radius: fewer neighbours than this widen the search."""
     wide_step: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5
     """``context`` with a radius: the trust region's half-width while too few windows are near."""
+    part_trials: Annotated[int, msgspec.Meta(ge=100, le=10_000_000)] | None = 1000
+    """``context``/``forget``/``fixed``: the study's journal is written in parts of this many
+    trials, and only the current part's trials stay in Optuna's memory (the strategies read every
+    complete trial from four numbers each), so a station open all day does not grow with its
+    trials (docs/tuner.md, "A study in parts"). None: one file. ``paper`` and ``warm`` always
+    keep one: their TPE reads the study's whole history."""
 
 
 Endpoint = Annotated[str, msgspec.Meta(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]

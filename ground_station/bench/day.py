@@ -168,7 +168,7 @@ def run_day(hours: float, out: Path) -> dict[str, Any]:
             day.flush()
             rss.append((day.k0 / fs, rss_trimmed_mb("day")))
         tr = core.tracks[te.DEVICE_ID]
-        trials = len(tr.tuner.history()) if tr.tuner else 0
+        trials = tr.tuner.n_trials if tr.tuner else 0
         chunks = sink.chunks
     finally:
         core.close()

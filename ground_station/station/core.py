@@ -704,7 +704,7 @@ class StationCore:
             "windows_failed": tr.windows_failed,
             "failed_reasons": tr.failed_reasons,
             "station_token_seen": None if not tr.commands else not tr.token_unseen,
-            "trials": len(tr.tuner.history()) if tr.tuner else None,
+            "trials": tr.tuner.n_trials if tr.tuner else None,
             "study": tr.tuner.study_name if tr.tuner else None,
             **_percentiles(tr.latencies_s, "latency_ms", peak=False),
             **_percentiles(tr.round_trips_s, "round_trip_ms", peak=True),

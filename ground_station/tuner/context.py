@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Sequence
 from typing import Final
 
 import numpy as np
@@ -47,7 +48,7 @@ MIN_PAIRS: Final = 4
 """``differenced`` anchor: fewer usable pairs than this leave β where it is."""
 
 
-def value_of(trial: FrozenTrial) -> float:
+def value_of(trial: FrozenTrial | Done) -> float:
     """The objective of a COMPLETE trial."""
     value = trial.value
     if value is None:  # only COMPLETE trials are passed here
@@ -55,7 +56,7 @@ def value_of(trial: FrozenTrial) -> float:
     return float(value)
 
 
-def model_best(chosen: list[FrozenTrial], beta_min: float, beta_max: float) -> float:
+def model_best(chosen: Sequence[FrozenTrial | Done], beta_min: float, beta_max: float) -> float:
     """β maximizing a quadratic least-squares fit of f(β) over ``chosen`` (within bounds)."""
     b = np.asarray([t.params[PARAM] for t in chosen])
     f = np.asarray([value_of(t) for t in chosen])
@@ -71,7 +72,7 @@ def model_best(chosen: list[FrozenTrial], beta_min: float, beta_max: float) -> f
 
 
 def differenced_best(
-    chosen: list[FrozenTrial],
+    chosen: Sequence[FrozenTrial | Done],
     contexts: ContextIndex,
     beta_min: float,
     beta_max: float,
@@ -158,21 +159,130 @@ def _posterior(
     return float(theta[0]), float(theta[1])
 
 
+class Done:
+    """A complete trial as the strategies read it: its number, β, f and its window's context
+    (all ``inf`` when it has none). What :class:`DoneTrials` hands out; it reads like an Optuna
+    ``FrozenTrial`` where the strategies read one (``number``, ``params``, ``value``)."""
+
+    __slots__ = ("beta", "context", "number", "value")
+
+    def __init__(self, number: int, beta: float, value: float, context: tuple[float, ...]) -> None:
+        self.number = number
+        self.beta = beta
+        self.value = value
+        self.context = context
+
+    @property
+    def params(self) -> dict[str, float]:
+        return {PARAM: self.beta}
+
+
+class DoneTrials:
+    """Every complete trial of a study, in number order, as columns: number, β, f and the three
+    numbers of the window's context (48 bytes a trial). The tuner keeps these instead of Optuna's
+    trial objects (~2 KB each), so a study's earlier parts need not stay in memory
+    (docs/tuner.md, "A study in parts")."""
+
+    def __init__(self) -> None:
+        self._n = 0
+        self._numbers = np.empty(0, dtype=np.int64)
+        self._values = np.empty(0)
+        self._betas = np.empty(0)
+        self._contexts = np.empty((0, 3))
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _grow(self, need: int) -> None:
+        size = max(need, 2 * len(self._numbers), 64)
+        n = self._n
+        for name in ("_numbers", "_values", "_betas", "_contexts"):
+            old = getattr(self, name)
+            grown = np.empty((size, *old.shape[1:]), dtype=old.dtype)
+            grown[:n] = old[:n]
+            setattr(self, name, grown)
+
+    def append(self, number: int, beta: float, value: float, context: list[float] | None) -> None:
+        """A trial just completed (or read from the journal); ``context`` as stored with it.
+        In number order: a number below the last one is put in its place."""
+        n = self._n
+        if n + 1 > len(self._numbers):
+            self._grow(n + 1)
+        at = n
+        if n and number < self._numbers[n - 1]:
+            at = int(np.searchsorted(self._numbers[:n], number))
+            for col in (self._numbers, self._values, self._betas, self._contexts):
+                col[at + 1 : n + 1] = col[at:n].copy()
+        self._numbers[at] = number
+        self._values[at] = value
+        self._betas[at] = beta
+        if isinstance(context, list) and len(context) == 3:
+            self._contexts[at] = [float(x) for x in context]
+        else:
+            self._contexts[at] = math.inf
+        self._n = n + 1
+
+    def truncate(self, below: int) -> None:
+        """Forget the trials numbered ``below`` or more (the study's current part, read again)."""
+        self._n = int(np.searchsorted(self._numbers[: self._n], below))
+
+    def _done(self, i: int) -> Done:
+        return Done(
+            int(self._numbers[i]),
+            float(self._betas[i]),
+            float(self._values[i]),
+            tuple(float(x) for x in self._contexts[i]),
+        )
+
+    def __getitem__(self, i: int) -> Done:
+        if not -self._n <= i < self._n:
+            raise IndexError(i)
+        return self._done(i % self._n)
+
+    def tail(self, k: int) -> list[Done]:
+        """The latest ``k`` (fewer if there are fewer)."""
+        return [self._done(i) for i in range(max(0, self._n - k), self._n)]
+
+    def best(self) -> Done | None:
+        """The highest f, the earliest among equals; None when there is none."""
+        if not self._n:
+            return None
+        return self._done(int(np.argmax(self._values[: self._n])))
+
+    def nearest(self, context: Context, history: int, radius: float | None = None) -> list[Done]:
+        """The ``history`` trials whose own window's context is nearest ``context`` (Euclidean in
+        units of :data:`CONTEXT_SCALE`; ties to the more recent), in number order; only those
+        within ``radius`` when one is given; trials without a context count as farthest."""
+        rows = self._contexts[: self._n]
+        d = np.linalg.norm(
+            (rows - np.asarray(context.values())) / np.asarray(CONTEXT_SCALE), axis=1
+        )
+        # Nearest first, the most recent among equals (lexsort's last key is the primary one);
+        # sorted only among the candidates as near as the history-th nearest (ties included), so
+        # a step does not sort a day's worth of rows (docs/benchmarks.md, "The tuner over a long
+        # day").
+        if len(d) > history:
+            kth = np.partition(d, history - 1)[history - 1]
+            candidates = np.flatnonzero(d <= kth) if not np.isnan(kth) else np.arange(len(d))
+        else:
+            candidates = np.arange(len(d))
+        order = candidates[np.lexsort((-candidates, d[candidates]))][:history]
+        if radius is not None:
+            order = order[d[order] <= radius]
+        return [self._done(int(i)) for i in sorted(order)]
+
+
 class ContextIndex:
-    """The contexts of a study's complete trials, one row per trial, read once each."""
+    """The contexts of the trials the anchors compare: a :class:`Done` carries its own; an Optuna
+    trial's is read from its attribute once."""
 
     def __init__(self) -> None:
         self._contexts: dict[int, tuple[float, ...]] = {}
-        self._rows = np.empty((0, 3))
-        self._n_rows = 0
-        self._rows_last = -1
 
-    def remember(self, trial_number: int, context: Context) -> None:
-        """The context of a trial just told (what the journal now holds for it)."""
-        self._contexts[trial_number] = tuple(context.values())
-
-    def context_of(self, t: FrozenTrial) -> tuple[float, ...]:
+    def context_of(self, t: FrozenTrial | Done) -> tuple[float, ...]:
         """The context of a complete trial's window (all ``inf`` when it has none)."""
+        if isinstance(t, Done):
+            return t.context
         c = self._contexts.get(t.number)
         if c is None:
             stored = t.user_attrs.get(CONTEXT_ATTR)
@@ -182,46 +292,3 @@ class ContextIndex:
                 c = (math.inf,) * 3
             self._contexts[t.number] = c
         return c
-
-    def nearest(
-        self,
-        done: list[FrozenTrial],
-        context: Context,
-        history: int,
-        radius: float | None = None,
-    ) -> list[FrozenTrial]:
-        """The ``history`` complete trials whose own window's context is nearest ``context``
-        (Euclidean in units of :data:`CONTEXT_SCALE`; ties to the more recent), only those within
-        ``radius`` when one is given; trials without a context count as farthest."""
-        # One row per complete trial, in number order; complete trials only ever append (one
-        # trial is pending at a time), so only the new ones are read.
-        # The rows live in a buffer that doubles as it fills, so a step copies only what is new,
-        # not a day's worth of rows (docs/benchmarks.md, "The tuner over a long day").
-        n_rows, last = self._n_rows, self._rows_last
-        if n_rows > len(done) or (n_rows and done[n_rows - 1].number != last):
-            n_rows = 0
-        fresh = [self.context_of(t) for t in done[n_rows:]]
-        if fresh:
-            need = n_rows + len(fresh)
-            if need > len(self._rows):
-                grown = np.empty((max(need, 2 * len(self._rows), 64), 3))
-                grown[:n_rows] = self._rows[:n_rows]
-                self._rows = grown
-            self._rows[n_rows:need] = fresh
-            n_rows = need
-        self._n_rows, self._rows_last = n_rows, done[-1].number
-        rows = self._rows[:n_rows]
-        d = np.linalg.norm(
-            (rows - np.asarray(context.values())) / np.asarray(CONTEXT_SCALE), axis=1
-        )
-        # Nearest first, the most recent among equals (lexsort's last key is the primary one);
-        # sorted only among the candidates as near as the history-th nearest (ties included).
-        if len(d) > history:
-            kth = np.partition(d, history - 1)[history - 1]
-            candidates = np.flatnonzero(d <= kth) if not np.isnan(kth) else np.arange(len(d))
-        else:
-            candidates = np.arange(len(d))
-        order = candidates[np.lexsort((-candidates, d[candidates]))][:history]
-        if radius is not None:
-            order = order[d[order] <= radius]
-        return [done[i] for i in sorted(order)]

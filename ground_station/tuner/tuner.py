@@ -41,6 +41,17 @@ Choices (documented here because they change behaviour):
   (only ``seed`` and ``n_startup_trials`` are passed to ``TPESampler``; several of its other
   arguments are deprecated), so nothing needs suppressing.
 * The GP sampler needs torch and is not offered.
+* The journal in parts (``TunerConfig.part_trials``, 1 000 by default; ``forget``, ``context`` and
+  ``fixed`` only): after that many trials the study goes on in a new file beside the first,
+  ``negdamp-<device>-<user>.part<k>.journal``, a study of the same name whose user attribute
+  ``first_trial`` is the number, in the whole study, of its trial 0. Only the current part is
+  open in Optuna; every complete trial is kept as its number, β, f and context
+  (:class:`~ground_station.tuner.context.DoneTrials`), which is all these strategies read, so
+  their proposals are exactly what one file gives (tests/tuner/test_parts.py) while Optuna's
+  ~2 KB a trial no longer accumulates over a lab day (docs/tuner.md, "A study in parts"). On
+  opening, the earlier parts are read once and closed; a part missing between two others is an
+  error naming it. Trial numbers are the whole study's; :meth:`Tuner.history` reads the earlier
+  parts from their files.
 
 Settings come from :class:`shared.config.TunerConfig` (β bounds, seed, start-up trials, strategy,
 history, trust region and its anchor, warm start, fixed β); the sampler and TPE's candidates,
@@ -49,8 +60,8 @@ are :mod:`ground_station.tuner.journal`; context selection and the trust region'
 :mod:`ground_station.tuner.context`.
 
 Strategies (``TunerConfig.strategy``; compared in docs/tuner.md by ``negdamp sim tune-eval``).
-The journal always holds every trial; what differs is which past windows the proposal is drawn
-from:
+The journal (all its parts) always holds every trial; what differs is which past windows the
+proposal is drawn from:
 
 * ``paper``: the paper's optimizer, one TPE study over all history (§II-B), Optuna's random
   start-up (``n_startup_trials``, 10) first.
@@ -82,7 +93,8 @@ records exactly the β that was applied.
 
 from __future__ import annotations
 
-import bisect
+import contextlib
+import glob
 import logging
 import math
 import numbers
@@ -99,6 +111,7 @@ import numpy as np
 import optuna
 from optuna.distributions import FloatDistribution
 from optuna.storages import BaseStorage, InMemoryStorage, JournalStorage
+from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FrozenTrial, TrialState
 
 from ground_station.station.windowing import Context
@@ -106,6 +119,8 @@ from ground_station.tuner.context import (
     CONTEXT_ATTR,
     PARAM,
     ContextIndex,
+    Done,
+    DoneTrials,
     differenced_best,
     model_best,
     value_of,
@@ -140,6 +155,10 @@ ANCHORS: Final = tuple(a.value for a in TunerAnchor)
 changes between consecutive windows, by least squares or under the population's curve (see the
 module docstring)."""
 STRATEGIES: Final = ("paper", "warm", "forget", "context", "fixed")
+PARTED: Final = ("forget", "context", "fixed")
+"""The strategies whose journal is written in parts of ``part_trials`` (they choose every β
+themselves, from :class:`~ground_station.tuner.context.DoneTrials`); ``paper`` and ``warm`` keep
+one part: their TPE reads the study's whole history."""
 SLIM_CACHE_PER_HISTORY: Final = 4
 """The slim trials cached (:meth:`Tuner._slim`) are at most this many times ``history``, then
 cleared (rebuilding one ask's costs ~1 ms). Each is ~1 KB, and a drifting trust region makes new
@@ -252,7 +271,7 @@ def _check_prior(c: TunerConfig) -> None:
 
 
 def _check_context(c: TunerConfig) -> None:
-    """The ``context`` strategy's radius settings (docs/tuner.md)."""
+    """The ``context`` strategy's radius settings (docs/tuner.md), and the journal's parts."""
     r = c.context_radius
     if r is not None and not (math.isfinite(r) and r > 0):
         raise ValueError(f"context_radius must be a positive number or None, got {r!r}")
@@ -261,6 +280,9 @@ def _check_context(c: TunerConfig) -> None:
         raise ValueError(f"min_neighbours must be a positive integer, got {n!r}")
     if not (math.isfinite(c.wide_step) and c.wide_step > 0):
         raise ValueError(f"wide_step must be a positive number, got {c.wide_step!r}")
+    part = c.part_trials
+    if part is not None and (isinstance(part, bool) or not isinstance(part, int) or part < 100):
+        raise ValueError(f"part_trials must be an integer >= 100 or None, got {part!r}")
 
 
 class Tuner:
@@ -318,8 +340,15 @@ class Tuner:
         self._slim_trials: dict[tuple[int, float, float], FrozenTrial] = {}
         self._n_trials = 0
         self._last_beta: float | None = None
-        self._done: list[FrozenTrial] = []
+        self._done = DoneTrials()
         self._index = ContextIndex()
+        self._part_trials = config.part_trials if self.strategy in PARTED else None
+        self._part = 0
+        """The journal's part the study is written to now (0: :attr:`journal_path` itself)."""
+        self._firsts = [0]
+        """The number of each part's first trial."""
+        self._closed_last_beta: float | None = None
+        """The β of the last trial of the parts before the current one."""
         self._device_id = device_id
         self._user_id = user_id
         self._beta_min = float(config.beta_min)
@@ -344,7 +373,25 @@ class Tuner:
     # -- opening and repair ------------------------------------------------------------------
 
     def _open(self, seed: int, n_startup_trials: int, sampler: str) -> None:
-        path = self.journal_path
+        last = 0
+        while self._part_path(last + 1).exists():
+            last += 1
+        later = sorted(
+            int(m.group(1))
+            for p in self._study_dir.glob(f"{glob.escape(self.study_name)}.part*.journal")
+            if (m := re.fullmatch(rf"{re.escape(self.study_name)}\.part(\d+)\.journal", p.name))
+            and int(m.group(1)) > last
+        )
+        if later:
+            raise ValueError(
+                f"study {self.study_name} has part {later[0]} of its journal "
+                f"({self._part_path(later[0])}) but not part {last + 1}: "
+                "a part is missing, and its trials would be lost"
+            )
+        for part in range(last):
+            self._read_closed_part(part)
+        self._part = last
+        path = self._part_path(last)
         # We own the study (flock), so a leftover Optuna write lock is from a dead writer.
         torn, stale_lock = repair_file(path)
         quiet_optuna()
@@ -354,7 +401,7 @@ class Tuner:
             existing_id: int | None = self._storage.get_study_id_from_name(self.study_name)
         except KeyError:
             existing_id = None
-        n_existing = (
+        n_existing = self._offset + (
             0
             if existing_id is None
             else len(self._storage.get_all_trials(existing_id, deepcopy=False))
@@ -380,32 +427,149 @@ class Tuner:
             )
         self._study_id = self._storage.get_study_id_from_name(self.study_name)
         self._check_study_attrs()
+        if existing_id is not None:
+            self._check_first(self._part, self._study.user_attrs)
 
         running = [t.number for t in self._study.get_trials(states=(TrialState.RUNNING,))]
         for number in running:
             self._finish_failed(number, RESTART_REASON)
         self._reload()
-        self.repaired = RepairReport(torn, running, stale_lock)
+        self.repaired = RepairReport(torn, [self._offset + n for n in running], stale_lock)
         if not self.repaired.clean:
             _log.warning("repaired tuner journal %s: %s", path, self.repaired)
 
     def _reload(self) -> None:
-        """What each step reads, from the study: the number of trials, the latest one's β and
-        the complete trials in number order. Kept up to date by ask and tell from then on,
-        because Optuna's ``get_trials`` copies the list of every trial at each call
-        (docs/benchmarks.md, "The tuner over a long day")."""
+        """What each step reads, from the study's current part (the earlier parts were read on
+        opening): the number of trials, the latest one's β and the complete trials in number
+        order. Kept up to date by ask and tell from then on, because Optuna's ``get_trials``
+        copies the list of every trial at each call (docs/benchmarks.md, "The tuner over a long
+        day")."""
         trials = self._study.get_trials(deepcopy=False)
-        self._n_trials = len(trials)
-        last = trials[-1].params.get(PARAM) if trials else None
-        self._last_beta = None if last is None else float(last)
-        self._done = [t for t in trials if t.state == TrialState.COMPLETE]
-
-    def _remember_done(self, trial: FrozenTrial) -> None:
-        """A trial just told, into the complete trials kept in number order."""
-        if self._done and trial.number < self._done[-1].number:
-            bisect.insort(self._done, trial, key=lambda t: t.number)
+        first = self._offset
+        self._n_trials = first + len(trials)
+        if trials:
+            last = trials[-1].params.get(PARAM)
+            self._last_beta = None if last is None else float(last)
         else:
-            self._done.append(trial)
+            self._last_beta = self._closed_last_beta
+        self._done.truncate(first)
+        for t in trials:
+            if t.state == TrialState.COMPLETE:
+                self._remember_done(first + t.number, t)
+
+    def _remember_done(self, number: int, trial: FrozenTrial) -> None:
+        """A complete trial (``number`` in the whole study), into the complete trials."""
+        self._done.append(
+            number, float(trial.params[PARAM]), value_of(trial), trial.user_attrs.get(CONTEXT_ATTR)
+        )
+
+    # -- the journal in parts ----------------------------------------------------------------
+
+    @property
+    def _offset(self) -> int:
+        """The number, in the whole study, of the current part's first trial."""
+        return self._firsts[self._part]
+
+    def _part_path(self, part: int) -> Path:
+        if part == 0:
+            return self.journal_path
+        return self._study_dir / f"{self.study_name}.part{part}.journal"
+
+    @property
+    def journal_paths(self) -> list[Path]:
+        """Every part of the study's journal in order: :attr:`journal_path` first, then one file
+        per ``part_trials`` trials (docs/tuner.md, "A study in parts")."""
+        return [self._part_path(k) for k in range(self._part + 1)]
+
+    def _part_trials_of(self, part: int) -> list[FrozenTrial]:
+        """The trials of an earlier part, read from its file (nothing of it is kept open)."""
+        path = self._part_path(part)
+        storage = JournalStorage(JournalFileBackend(str(path)))
+        try:
+            study_id = storage.get_study_id_from_name(self.study_name)
+        except KeyError:
+            raise ValueError(
+                f"{path}, part {part} of study {self.study_name}, holds no such study; "
+                "it is not this study's journal"
+            ) from None
+        attrs = storage.get_study_user_attrs(study_id)
+        self._check_first(part, attrs)
+        bounds = (attrs.get("beta_min"), attrs.get("beta_max"))
+        if bounds != (self._beta_min, self._beta_max):
+            raise ValueError(
+                f"{path}, part {part} of study {self.study_name}, has β bounds "
+                f"[{bounds[0]}, {bounds[1]}], not [{self._beta_min}, {self._beta_max}]"
+            )
+        return storage.get_all_trials(study_id, deepcopy=False)
+
+    def _check_first(self, part: int, attrs: dict[str, object]) -> None:
+        """A part after the first names the number of its first trial: it must follow on from
+        the parts before it (none missing, none from another study)."""
+        first = self._firsts[part]
+        if part and attrs.get("first_trial") != first:
+            raise ValueError(
+                f"{self._part_path(part)}, part {part} of study {self.study_name}, starts at "
+                f"trial {attrs.get('first_trial')}, but the parts before it hold {first} trials"
+            )
+
+    def _read_closed_part(self, part: int) -> None:
+        """An earlier part, on opening: its complete trials into :attr:`_done`, its count."""
+        repair_file(self._part_path(part))  # a torn tail is cut; garbage before it is an error
+        trials = self._part_trials_of(part)
+        first = self._firsts[part]
+        for t in trials:
+            if t.state == TrialState.COMPLETE:
+                self._remember_done(first + t.number, t)
+        if trials:
+            last = trials[-1].params.get(PARAM)
+            self._closed_last_beta = None if last is None else float(last)
+        self._firsts.append(first + len(trials))
+
+    def _roll(self) -> None:
+        """Go on in a new part of the journal: the current part's file is closed, and Optuna's
+        trial objects of it let go; the strategies keep reading every complete trial from
+        :class:`~ground_station.tuner.context.DoneTrials`. If the new part cannot be started
+        (a full disk), the study goes on in the current one, and no other part is tried."""
+        part = self._part + 1
+        path = self._part_path(part)
+        journal: JournalFile | None = None
+        try:
+            journal = JournalFile(str(path))
+            storage = JournalStorage(journal)
+            study = optuna.create_study(
+                storage=storage,
+                sampler=make_sampler("random", self.sampler_seed, 0),
+                study_name=self.study_name,
+                direction="maximize",
+            )
+            study.set_user_attr("device_id", self._device_id)
+            study.set_user_attr("user_id", self._user_id)
+            study.set_user_attr("beta_min", self._beta_min)
+            study.set_user_attr("beta_max", self._beta_max)
+            study.set_user_attr("first_trial", self._n_trials)
+            journal.sync()
+        except (OSError, optuna.exceptions.OptunaError) as exc:
+            if journal is not None:
+                with contextlib.suppress(OSError):
+                    journal.close()
+            with contextlib.suppress(OSError):
+                path.unlink(missing_ok=True)
+            self._part_trials = None
+            _log.warning(
+                "could not start part %d of study %s (%s): going on in part %d",
+                part,
+                self.study_name,
+                exc,
+                self._part,
+            )
+            return
+        old = self._journal
+        self._journal, self._storage, self._study = journal, storage, study
+        self._study_id = storage.get_study_id_from_name(self.study_name)
+        self._firsts.append(self._n_trials)
+        self._part = part
+        self._closed_last_beta = self._last_beta
+        old.close()
 
     def _check_study_attrs(self) -> None:
         if self._study.direction != optuna.study.StudyDirection.MAXIMIZE:
@@ -416,6 +580,8 @@ class Tuner:
             self._study.set_user_attr("user_id", self._user_id)
             self._study.set_user_attr("beta_min", self._beta_min)
             self._study.set_user_attr("beta_max", self._beta_max)
+            if self._part:
+                self._study.set_user_attr("first_trial", self._offset)
         elif (attrs["beta_min"], attrs["beta_max"]) != (self._beta_min, self._beta_max):
             raise ValueError(
                 f"study {self.study_name} in {self.journal_path} was created with β bounds "
@@ -432,7 +598,7 @@ class Tuner:
 
     @property
     def journal_path(self) -> Path:
-        """The Optuna journal file holding the study."""
+        """The Optuna journal file holding the study (its first part: :attr:`journal_paths`)."""
         return self._study_dir / f"{self.study_name}.journal"
 
     @property
@@ -453,13 +619,15 @@ class Tuner:
             self._check_open()
             if self._pending is not None:
                 return self._pending
+            if self._part_trials is not None and self._n_trials - self._offset >= self._part_trials:
+                self._roll()
             chosen = self._strategy_beta(context)
             if chosen is None:
                 trial = self._study.ask()
-                number = trial.number
+                number = self._offset + trial.number
                 beta = trial.suggest_float(PARAM, self._beta_min, self._beta_max)
             else:
-                number, beta = self._create_running(chosen), chosen
+                number, beta = self._offset + self._create_running(chosen), chosen
             self._n_trials = max(self._n_trials, number + 1)
             self._last_beta = beta
             self._pending = Proposal(number, beta)
@@ -468,9 +636,9 @@ class Tuner:
 
     def _create_running(self, beta: float) -> int:
         """A new RUNNING trial that holds ``beta`` (the strategy's choice), in one journal
-        record. ``enqueue_trial`` then ``ask`` wrote three, and each ``ask`` scans every trial
-        of the study for a waiting one: a step that grew with the day (docs/benchmarks.md, "The
-        tuner over a long day")."""
+        record; its number in the current part. ``enqueue_trial`` then ``ask`` wrote three, and
+        each ``ask`` scans every trial of the study for a waiting one: a step that grew with the
+        day (docs/benchmarks.md, "The tuner over a long day")."""
         template = optuna.trial.create_trial(
             state=TrialState.RUNNING,
             params={PARAM: beta},
@@ -505,14 +673,15 @@ class Tuner:
         if self.strategy == "warm":
             return None
         step = self._max_step
+        chosen: list[Done]
         if self.strategy == "context" and context is not None:
-            chosen = self._index.nearest(done, context, self._history, self._radius)
+            chosen = done.nearest(context, self._history, self._radius)
             if self._radius is not None and len(chosen) < self._min_neighbours:
                 # Too few windows near this gait (a terrain not met yet, or a session's start):
                 # a wider search, around what the near ones say or else the latest β.
                 step = self._wide_step
         else:
-            chosen = done[-self._history :]
+            chosen = done.tail(self._history)
         lo, hi = self._beta_min, self._beta_max
         if step is not None:
             # The trust region: TPE searches only within max_step of the anchor, and learns
@@ -520,7 +689,7 @@ class Tuner:
             last = 0.5 * (lo + hi) if self._last_beta is None else self._last_beta
             anchor = self._anchor_beta(chosen, last)
             lo, hi = max(lo, anchor - step), min(hi, anchor + step)
-            chosen = [t for t in chosen if lo <= t.params[PARAM] <= hi]
+            chosen = [t for t in chosen if lo <= t.beta <= hi]
         scratch = optuna.create_study(
             storage=InMemoryStorage(),
             sampler=optuna.samplers.TPESampler(
@@ -534,7 +703,7 @@ class Tuner:
         t = scratch.ask()
         return float(t.suggest_float(PARAM, lo, hi))
 
-    def _anchor_beta(self, chosen: list[FrozenTrial], last: float) -> float:
+    def _anchor_beta(self, chosen: list[Done], last: float) -> float:
         """The trust region's centre (:data:`ANCHORS`); ``last``: the previous window's β."""
         if not chosen or self._anchor == "last":
             return last
@@ -549,7 +718,7 @@ class Tuner:
             )
         return model_best(chosen, self._beta_min, self._beta_max)
 
-    def _slim(self, trial: FrozenTrial, lo: float, hi: float) -> FrozenTrial:
+    def _slim(self, trial: Done, lo: float, hi: float) -> FrozenTrial:
         """β (in the search interval [lo, hi]) and f only, what TPE reads; cached per interval:
         copying whole trials dominated the step."""
         key = (trial.number, lo, hi)
@@ -558,9 +727,9 @@ class Tuner:
             if len(self._slim_trials) >= SLIM_CACHE_PER_HISTORY * self._history:
                 self._slim_trials.clear()
             slim = optuna.trial.create_trial(
-                params={PARAM: trial.params[PARAM]},
+                params={PARAM: trial.beta},
                 distributions={PARAM: FloatDistribution(lo, hi)},
-                value=value_of(trial),
+                value=trial.value,
             )
             self._slim_trials[key] = slim
         return slim
@@ -581,9 +750,8 @@ class Tuner:
             trial_id = self._check_running(trial_number)
             if context is not None:
                 self._storage.set_trial_user_attr(trial_id, CONTEXT_ATTR, context.values())
-                self._index.remember(trial_number, context)
-            self._study.tell(trial_number, float(objective))
-            self._remember_done(self._storage.get_trial(trial_id))
+            self._study.tell(trial_number - self._offset, float(objective))
+            self._remember_done(trial_number, self._storage.get_trial(trial_id))
             self._clear_pending(trial_number)
             self._synced()
 
@@ -594,11 +762,12 @@ class Tuner:
         with self._lock:
             self._check_open()
             self._check_running(trial_number)
-            self._finish_failed(trial_number, reason)
+            self._finish_failed(trial_number - self._offset, reason)
             self._clear_pending(trial_number)
             self._synced()
 
     def _finish_failed(self, trial_number: int, reason: str) -> None:
+        """Fail trial ``trial_number`` of the current part (its number there)."""
         trial_id = self._storage.get_trial_id_from_study_id_trial_number(
             self._study_id, trial_number
         )
@@ -609,11 +778,16 @@ class Tuner:
         """The storage's id of ``trial_number``, a trial of this study still running."""
         if isinstance(trial_number, bool) or not isinstance(trial_number, int):
             raise ValueError(f"trial number must be an int, got {trial_number!r}")
+        if 0 <= trial_number < self._offset:
+            raise ValueError(
+                f"trial {trial_number} of study {self.study_name} is already finished "
+                "(an earlier part of its journal)"
+            )
         try:
             if trial_number < 0:
                 raise KeyError(trial_number)
             trial_id = self._storage.get_trial_id_from_study_id_trial_number(
-                self._study_id, trial_number
+                self._study_id, trial_number - self._offset
             )
         except KeyError:
             raise ValueError(
@@ -653,17 +827,26 @@ class Tuner:
         """The complete trial with the highest objective so far (earliest on ties)."""
         with self._lock:
             self._check_open()
-            done = self._study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-            if not done:
-                return None
-            top = max(done, key=lambda t: (value_of(t), -t.number))
-            return Proposal(top.number, float(top.params[PARAM]))
+            top = self._done.best()
+            return None if top is None else Proposal(top.number, top.beta)
 
     def history(self) -> list[TrialRecord]:
-        """Every trial in number order: β, objective (None unless COMPLETE), state, reason."""
+        """Every trial in number order: β, objective (None unless COMPLETE), state, reason.
+        The journal's earlier parts are read from their files for it."""
         with self._lock:
             self._check_open()
-            return [_record(t) for t in self._study.get_trials(deepcopy=False)]
+            records = []
+            for part in range(self._part):
+                first = self._firsts[part]
+                records += [_record(t, first) for t in self._part_trials_of(part)]
+            first = self._offset
+            return records + [_record(t, first) for t in self._study.get_trials(deepcopy=False)]
+
+    @property
+    def n_trials(self) -> int:
+        """The study's trials so far, in every part (what :meth:`history` would list)."""
+        with self._lock:
+            return self._n_trials
 
     # -- lifetime ---------------------------------------------------------------------------
 
@@ -693,11 +876,12 @@ class Tuner:
             raise RuntimeError(f"tuner for study {self.study_name} is closed")
 
 
-def _record(trial: FrozenTrial) -> TrialRecord:
+def _record(trial: FrozenTrial, first: int) -> TrialRecord:
+    """``trial`` of a part whose first trial is number ``first`` of the study."""
     beta = trial.params.get(PARAM)
     reason = trial.user_attrs.get(_FAIL_ATTR)
     return TrialRecord(
-        number=trial.number,
+        number=first + trial.number,
         beta=None if beta is None else float(beta),
         value=value_of(trial) if trial.state == TrialState.COMPLETE else None,
         state=trial.state.name,

@@ -11,13 +11,12 @@ from typing import Any
 
 import msgspec
 import numpy as np
-import optuna
 import pytest
 from optuna.storages import JournalStorage
 
 from ground_station.bench.tuner_step import _prefill, _random_context, _synthetic_objective
 from ground_station.station.windowing import Context
-from ground_station.tuner.context import CONTEXT_ATTR, CONTEXT_SCALE, PARAM, ContextIndex
+from ground_station.tuner.context import CONTEXT_SCALE, PARAM, ContextIndex, DoneTrials
 from ground_station.tuner.tuner import Tuner
 from shared.config import TunerConfig, TunerStrategy
 
@@ -56,23 +55,12 @@ def test_a_step_never_lists_every_trial(
     assert [r.state for r in history[300:]].count("FAIL") == 1
 
 
-def _trial(number: int, context: list[float] | None) -> optuna.trial.FrozenTrial:
-    t = optuna.trial.create_trial(
-        params={PARAM: 1.5},
-        distributions={PARAM: optuna.distributions.FloatDistribution(1.0, 2.5)},
-        value=0.0,
-        user_attrs={} if context is None else {CONTEXT_ATTR: context},
-    )
-    t.number = number
-    return t
-
-
 def test_the_nearest_windows_are_those_a_full_sort_gives() -> None:
     """Against a plain lexsort of every row: nearest first, the more recent among equals; trials
     without a context (infinitely far) and exact ties at the history's edge included."""
     rng = np.random.default_rng(11)
-    index = ContextIndex()
-    done: list[optuna.trial.FrozenTrial] = []
+    done = DoneTrials()
+    rows: list[list[float]] = []
     grid = [[40.0, 100.0, 0.6], [61.0, 88.0, 0.66], [36.0, 96.0, 0.66]]
     for step in range(600):
         # Contexts on a coarse grid (many exact ties), some missing.
@@ -81,12 +69,35 @@ def test_the_nearest_windows_are_those_a_full_sort_gives() -> None:
         else:
             base = grid[int(rng.integers(3))]
             ctx = [base[0] + float(rng.integers(3)), base[1], base[2]]
-        done.append(_trial(step, ctx))
+        done.append(step, 1.5, 0.0, ctx)
+        rows.append([math.inf] * 3 if ctx is None else ctx)
         query = Context(*grid[step % 3])
         for history in (5, 80):
-            got = [t.number for t in index.nearest(done, query, history)]
-            rows = np.array([index.context_of(t) for t in done])
-            d = np.linalg.norm((rows - np.asarray(query.values())) / CONTEXT_SCALE, axis=1)
-            want = sorted(np.lexsort((-np.arange(len(done)), d))[:history].tolist())
+            got = [t.number for t in done.nearest(query, history)]
+            d = np.linalg.norm(
+                (np.array(rows) - np.asarray(query.values())) / CONTEXT_SCALE, axis=1
+            )
+            want = sorted(np.lexsort((-np.arange(len(rows)), d))[:history].tolist())
             assert got == want, f"step {step}, history {history}"
-    assert math.isinf(index.context_of(next(t for t in done if not t.user_attrs))[0])
+    missing = next(i for i, r in enumerate(rows) if math.isinf(r[0]))
+    assert math.isinf(ContextIndex().context_of(done[missing])[0])
+
+
+def test_the_complete_trials_stay_in_number_order_and_read_back_as_told() -> None:
+    """DoneTrials: a trial completed out of order (a benchmark's added history) takes its place;
+    best is the highest f, the earliest among equals; tail and indexing read what was put in."""
+    done = DoneTrials()
+    for n, f in ((0, 0.1), (1, 0.5), (3, 0.2), (4, 0.5)):
+        done.append(n, 1.0 + n / 10, f, [40.0, 100.0, 0.6])
+    done.append(2, 1.2, 0.3, None)
+    assert [t.number for t in done.tail(10)] == [0, 1, 2, 3, 4]
+    assert (done[2].beta, done[2].value) == (1.2, 0.3)
+    assert math.isinf(done[2].context[0])
+    assert done[-1].params == {PARAM: 1.4}
+    best = done.best()
+    assert best is not None
+    assert best.number == 1  # 0.5 twice: the earlier
+    done.truncate(3)
+    assert [t.number for t in done.tail(10)] == [0, 1, 2]
+    with pytest.raises(IndexError):
+        done[3]
