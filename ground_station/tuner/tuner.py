@@ -51,7 +51,8 @@ Choices (documented here because they change behaviour):
   ~2 KB a trial no longer accumulates over a lab day (docs/tuner.md, "A study in parts"). On
   opening, the earlier parts are read once and closed; a part missing between two others is an
   error naming it. Trial numbers are the whole study's; :meth:`Tuner.history` reads the earlier
-  parts from their files.
+  parts from their files. A journal already in parts, reopened with ``paper`` or ``warm``, goes
+  on in its last part, and their TPE then reads that part's trials.
 
 Settings come from :class:`shared.config.TunerConfig` (β bounds, seed, start-up trials, strategy,
 history, trust region and its anchor, warm start, fixed β); the sampler and TPE's candidates,

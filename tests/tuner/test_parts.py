@@ -5,6 +5,7 @@ a journal Optuna itself reads."""
 
 from __future__ import annotations
 
+import errno
 import random
 from pathlib import Path
 
@@ -15,6 +16,8 @@ from optuna.storages import JournalStorage
 from optuna.storages.journal import JournalFileBackend
 
 from ground_station.station.windowing import Context
+from ground_station.tuner import tuner as tuner_module
+from ground_station.tuner.journal import JournalFile
 from ground_station.tuner.tuner import TrialRecord, Tuner
 from shared.config import TunerConfig, TunerStrategy
 
@@ -137,3 +140,30 @@ def test_a_part_too_small_is_refused_by_name(tmp_path: Path, bad: object) -> Non
         Tuner(tmp_path, "exo1", "u", cfg)
     with pytest.raises(msgspec.ValidationError, match="part_trials"):
         msgspec.convert({"part_trials": bad}, TunerConfig)
+
+
+def test_a_part_that_cannot_be_started_loses_nothing(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The new part's file cannot be made (a full disk): the study goes on in the part it has,
+    says so, and a later session splits it on."""
+    cfg = msgspec.structs.replace(TunerConfig(), part_trials=PART)
+
+    class FullDisk(JournalFile):
+        def __init__(self, path: str) -> None:
+            if ".part" in path:
+                raise OSError(errno.ENOSPC, "No space left on device", path)
+            super().__init__(path)
+
+    monkeypatch.setattr(tuner_module, "JournalFile", FullDisk)
+    _, history, _, n, tuner = _session(tmp_path, cfg, 130)
+    assert n == 130
+    assert [r.number for r in history] == list(range(130))
+    assert tuner.journal_paths == [tmp_path / "negdamp-exo1-u.journal"]
+    assert sorted(p.name for p in tmp_path.glob("*.journal")) == ["negdamp-exo1-u.journal"]
+    assert "could not start part 1 of study negdamp-exo1-u" in caplog.text
+    monkeypatch.undo()
+    _, again, _, n, tuner = _session(tmp_path, cfg, 10)  # the next session: 130 + 10
+    assert n == 140
+    assert again[:130] == history
+    assert len(tuner.journal_paths) == 2
