@@ -159,6 +159,14 @@ def _posterior(
     return float(theta[0]), float(theta[1])
 
 
+def stored_context(stored: object) -> tuple[float, ...]:
+    """A window's context as a trial's attribute holds it (a list of three numbers), or all
+    ``inf`` (farthest from every gait) when it has none."""
+    if isinstance(stored, list) and len(stored) == 3:
+        return tuple(float(x) for x in stored)
+    return (math.inf,) * 3
+
+
 class Done:
     """A complete trial as the strategies read it: its number, β, f and its window's context
     (all ``inf`` when it has none). What :class:`DoneTrials` hands out; it reads like an Optuna
@@ -216,10 +224,7 @@ class DoneTrials:
         self._numbers[at] = number
         self._values[at] = value
         self._betas[at] = beta
-        if isinstance(context, list) and len(context) == 3:
-            self._contexts[at] = [float(x) for x in context]
-        else:
-            self._contexts[at] = math.inf
+        self._contexts[at] = stored_context(context)
         self._n = n + 1
 
     def truncate(self, below: int) -> None:
@@ -285,10 +290,5 @@ class ContextIndex:
             return t.context
         c = self._contexts.get(t.number)
         if c is None:
-            stored = t.user_attrs.get(CONTEXT_ATTR)
-            if isinstance(stored, list) and len(stored) == 3:
-                c = tuple(float(x) for x in stored)
-            else:
-                c = (math.inf,) * 3
-            self._contexts[t.number] = c
+            c = self._contexts[t.number] = stored_context(t.user_attrs.get(CONTEXT_ATTR))
         return c

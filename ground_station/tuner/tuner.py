@@ -105,7 +105,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Final
+from typing import Any, Final
 
 import msgspec
 import numpy as np
@@ -495,12 +495,7 @@ class Tuner:
             ) from None
         attrs = storage.get_study_user_attrs(study_id)
         self._check_first(part, attrs)
-        bounds = (attrs.get("beta_min"), attrs.get("beta_max"))
-        if bounds != (self._beta_min, self._beta_max):
-            raise ValueError(
-                f"{path}, part {part} of study {self.study_name}, has β bounds "
-                f"[{bounds[0]}, {bounds[1]}], not [{self._beta_min}, {self._beta_max}]"
-            )
+        self._check_bounds(attrs, path)
         return storage.get_all_trials(study_id, deepcopy=False)
 
     def _check_first(self, part: int, attrs: dict[str, object]) -> None:
@@ -543,11 +538,7 @@ class Tuner:
                 study_name=self.study_name,
                 direction="maximize",
             )
-            study.set_user_attr("device_id", self._device_id)
-            study.set_user_attr("user_id", self._user_id)
-            study.set_user_attr("beta_min", self._beta_min)
-            study.set_user_attr("beta_max", self._beta_max)
-            study.set_user_attr("first_trial", self._n_trials)
+            self._write_identity(study, self._n_trials)
             journal.sync()
         except (OSError, optuna.exceptions.OptunaError) as exc:
             if journal is not None:
@@ -577,16 +568,26 @@ class Tuner:
             raise ValueError(f"study {self.study_name} in {self.journal_path} is not maximizing")
         attrs = self._study.user_attrs
         if "beta_min" not in attrs:
-            self._study.set_user_attr("device_id", self._device_id)
-            self._study.set_user_attr("user_id", self._user_id)
-            self._study.set_user_attr("beta_min", self._beta_min)
-            self._study.set_user_attr("beta_max", self._beta_max)
-            if self._part:
-                self._study.set_user_attr("first_trial", self._offset)
-        elif (attrs["beta_min"], attrs["beta_max"]) != (self._beta_min, self._beta_max):
+            self._write_identity(self._study, self._offset if self._part else None)
+        else:
+            self._check_bounds(attrs, self._part_path(self._part))
+
+    def _write_identity(self, study: optuna.Study, first_trial: int | None) -> None:
+        """A new study's (or part's) attributes: whose it is, its β bounds, and for a part after
+        the first the number of its first trial."""
+        study.set_user_attr("device_id", self._device_id)
+        study.set_user_attr("user_id", self._user_id)
+        study.set_user_attr("beta_min", self._beta_min)
+        study.set_user_attr("beta_max", self._beta_max)
+        if first_trial is not None:
+            study.set_user_attr("first_trial", first_trial)
+
+    def _check_bounds(self, attrs: dict[str, Any], path: Path) -> None:
+        """One study never mixes search spaces: the bounds it (this part of it) was made with."""
+        if (attrs.get("beta_min"), attrs.get("beta_max")) != (self._beta_min, self._beta_max):
             raise ValueError(
-                f"study {self.study_name} in {self.journal_path} was created with β bounds "
-                f"[{attrs['beta_min']}, {attrs['beta_max']}], not "
+                f"study {self.study_name} in {path} was created with β bounds "
+                f"[{attrs.get('beta_min')}, {attrs.get('beta_max')}], not "
                 f"[{self._beta_min}, {self._beta_max}]; use a new user id or study directory"
             )
 
