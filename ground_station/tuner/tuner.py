@@ -448,15 +448,18 @@ class Tuner:
         trials = self._study.get_trials(deepcopy=False)
         first = self._offset
         self._n_trials = first + len(trials)
-        if trials:
-            last = trials[-1].params.get(PARAM)
-            self._last_beta = None if last is None else float(last)
-        else:
-            self._last_beta = self._closed_last_beta
         self._done.truncate(first)
+        last = self._take_part(trials, first)
+        self._last_beta = last if trials else self._closed_last_beta
+
+    def _take_part(self, trials: list[FrozenTrial], first: int) -> float | None:
+        """A part's trials (its trial 0 is number ``first`` of the study): the complete ones into
+        the complete trials; the last one's β (None without trials, or before its β was drawn)."""
         for t in trials:
             if t.state == TrialState.COMPLETE:
                 self._remember_done(first + t.number, t)
+        last = trials[-1].params.get(PARAM) if trials else None
+        return None if last is None else float(last)
 
     def _remember_done(self, number: int, trial: FrozenTrial) -> None:
         """A complete trial (``number`` in the whole study), into the complete trials."""
@@ -513,12 +516,9 @@ class Tuner:
         repair_file(self._part_path(part))  # a torn tail is cut; garbage before it is an error
         trials = self._part_trials_of(part)
         first = self._firsts[part]
-        for t in trials:
-            if t.state == TrialState.COMPLETE:
-                self._remember_done(first + t.number, t)
+        last = self._take_part(trials, first)
         if trials:
-            last = trials[-1].params.get(PARAM)
-            self._closed_last_beta = None if last is None else float(last)
+            self._closed_last_beta = last
         self._firsts.append(first + len(trials))
 
     def _roll(self) -> None:
