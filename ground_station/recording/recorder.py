@@ -32,6 +32,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
@@ -61,6 +62,10 @@ time: at 0.01 s the recorder process took 4.1–4.2 % of a core beside a 500 Hz 
 2.8–3.0 % (its writer thread 2.3–2.4 → 1.05–1.1 %; docs/benchmarks.md, "Recording"). The file is
 flushed every :data:`FLUSH_INTERVAL_S` all the same."""
 SEEN_WINDOW = 4096
+JOIN_HOLD_S = 1.5
+"""How long a device's telemetry is held when the recorder joins it running (its first batch
+does not start at tick 0), for its cached head to arrive: the head is fetched when the device's
+publisher is seen and again 1 s later (:class:`~shared.transport.CachedHeads`)."""
 QUEUE_SAMPLES = 200_000
 """Bound on what waits to be written (about a minute of everything); beyond it the oldest go."""
 
@@ -239,6 +244,26 @@ class _Seen:
         return True
 
 
+@dataclass
+class _Joining:
+    """One device's telemetry while the recorder joins it: held from its first batch until the
+    batches held run from tick 0 without a hole or :data:`JOIN_HOLD_S` has passed, then written
+    in tick order (:meth:`Recorder._release`)."""
+
+    until_ns: int
+    held: list[tuple[int, int, bytes, msgspec.Struct]] = field(default_factory=list)
+    """(tick0, received_ns, payload, batch) in arrival order."""
+
+    def complete(self) -> bool:
+        """The held batches run from tick 0 to the latest without a hole."""
+        nxt = 0
+        for tick0, _, _, batch in sorted(self.held, key=lambda h: h[0]):
+            if tick0 > nxt:
+                return False
+            nxt = max(nxt, tick0 + len(batch.t_s))  # type: ignore[attr-defined]
+        return True
+
+
 class Recorder:
     """Subscribes to ``negdamp/**`` and records it from its own thread."""
 
@@ -273,6 +298,9 @@ class Recorder:
             CachedHeads(session, keys.ALL_EVENTS, self._on_sample),
         ]
         self._seen: dict[str, _Seen] = {}
+        self._joining: dict[str, _Joining] = {}
+        self._joined: set[str] = set()
+        """Telemetry keys written as they come: their head is in the file."""
         self.duplicates = 0
         """Samples that came twice (live and from a cache) and were written once."""
         self._stop = threading.Event()
@@ -295,6 +323,19 @@ class Recorder:
         payload = sample.payload.to_bytes()
         key = str(sample.key_expr)
         msg, bad = quarantine.check(key, payload)
+        if bad is None and key.endswith("/telemetry") and key not in self._joined:
+            self._hold(key, received_ns, payload, msg)
+            return
+        self._record(key, payload, received_ns, msg, bad)
+
+    def _record(
+        self,
+        key: str,
+        payload: bytes,
+        received_ns: int,
+        msg: msgspec.Struct | None,
+        bad: tuple[str, str] | None,
+    ) -> None:
         # Only valid messages are deduplicated: a peer's repeated garbage is kept, every copy.
         if (
             bad is None
@@ -307,6 +348,50 @@ class Recorder:
             self.sink.write(key, payload, received_ns, _publish_time_ns(payload, msg), bad)
         except OSError as exc:  # disk full, device gone: stop recording, keep tuning
             self._stopped(exc)
+
+    def _hold(self, key: str, received_ns: int, payload: bytes, msg: msgspec.Struct | None) -> None:
+        """A device's telemetry before its head is in the file. A device heard from its first
+        tick is written as it comes. One joined running is held until its cached head has come
+        (or :data:`JOIN_HOLD_S`), so that the file holds the session in tick order: the head can
+        arrive after the first live batch (:class:`~shared.transport.CachedHeads`)."""
+        tick0 = msg.tick0  # type: ignore[union-attr]
+        j = self._joining.get(key)
+        if j is None:
+            if tick0 == 0:
+                self._joined.add(key)
+                self._record(key, payload, received_ns, msg, None)
+                return
+            j = self._joining[key] = _Joining(received_ns + int(JOIN_HOLD_S * 1e9))
+        j.held.append((tick0, received_ns, payload, msg))  # type: ignore[arg-type]
+        if received_ns >= j.until_ns or j.complete():
+            self._release(key)
+
+    def _release(self, key: str) -> None:
+        """Write a joined device's held telemetry in tick order, each batch once. The batches
+        take the arrival times of the group in that order (a cached head fetched after the first
+        live batch is written at the join, where it belongs in the session), so the file read in
+        log-time order is in tick order too."""
+        j = self._joining.pop(key)
+        self._joined.add(key)
+        seen = self._seen.setdefault(key, _Seen())
+        unique = []
+        for h in sorted(j.held, key=lambda h: (h[0], h[1])):
+            if seen.first(h[2]):
+                unique.append(h)
+            else:
+                self.duplicates += 1
+        for (_, _, payload, msg), t_ns in zip(unique, sorted(h[1] for h in unique), strict=True):
+            if self.error is not None:
+                self.dropped += 1
+                continue
+            try:
+                self.sink.write(key, payload, t_ns, _publish_time_ns(payload, msg), None)
+            except OSError as exc:
+                self._stopped(exc)
+
+    def _release_due(self, now_ns: int, everything: bool = False) -> None:
+        for key in [k for k, j in self._joining.items() if everything or now_ns >= j.until_ns]:
+            self._release(key)
 
     def _flush_due(self) -> None:
         if self.error is None:
@@ -327,7 +412,9 @@ class Recorder:
             stopping = self._stop.is_set()  # after the flag, one last full drain
             if not q:
                 if stopping:
+                    self._release_due(0, everything=True)
                     return
+                self._release_due(self.clock_ns())
                 self._flush_due()  # what came before a pause reaches the disk too
                 time.sleep(POLL_S)
                 continue

@@ -4,7 +4,9 @@ docs/reliability.md's known limit; the same race as ros2/rmw_zenoh issue 976).
 One device, a CPU hog beside it (the load under which a stand-alone recorder lost its head in 4
 of ~16 runs), and 20 short joins of a recorder, each with a Zenoh session of its own: each
 recording must hold every tick from the oldest the device's cache still held at the join (its
-first tick while the device is younger than the cache's 20 s) to its end, contiguous.
+first tick while the device is younger than the cache's 20 s) to its end, contiguous, and in tick
+order in the file (the head can arrive after the first live batch: the recorder holds a joined
+device's batches until it has, ``JOIN_HOLD_S``).
 """
 
 from __future__ import annotations
@@ -31,23 +33,27 @@ LIVE_TICKS = 300
 """How long each recorder stays, in ticks after its join (0.6 s at 500 Hz)."""
 
 
-def _ticks(path: Path) -> tuple[list[int], int]:
-    """The recorded ticks, sorted and unique, and how many batches repeat one recorded before
-    (batches are 10 ticks, or fewer where the device ends one early: a β taken up or reached)."""
+def _ticks(path: Path) -> tuple[list[int], int, list[int]]:
+    """The recorded ticks, sorted and unique; how many batches repeat one recorded before
+    (batches are 10 ticks, or fewer where the device ends one early: a β taken up or reached);
+    and each batch's first tick in the file's order."""
     out: set[int] = set()
     seen: set[int] = set()
+    order: list[int] = []
     repeats = 0
     for m in iter_messages(path):
         if m.topic.endswith("/telemetry"):
             b = protocol.TELEMETRY.decode(m.data)
             repeats += b.tick0 in seen
             seen.add(b.tick0)
+            order.append(b.tick0)
             out.update(range(b.tick0, b.tick0 + len(b)))
-    return sorted(out), repeats
+    return sorted(out), repeats, order
 
 
-def _join(connect: str, path: Path, latest: list[int]) -> tuple[int, list[int], int]:
-    """One late join: (the device's last tick before it, the recorded ticks, duplicates)."""
+def _join(connect: str, path: Path, latest: list[int]) -> tuple[int, list[int], int, list[int]]:
+    """One late join: (the device's last tick before it, the recorded ticks, duplicates, the
+    batches' first ticks in file order)."""
     at_join = latest[0]
     session = open_session(ZenohConfig(connect=[connect]))
     try:
@@ -57,8 +63,7 @@ def _join(connect: str, path: Path, latest: list[int]) -> tuple[int, list[int], 
         assert rec.error is None, rec.error
     finally:
         session.close()
-    ticks, repeats = _ticks(path)
-    return at_join, ticks, repeats
+    return (at_join, *_ticks(path))
 
 
 def test_twenty_late_joins_under_load_all_get_the_cached_head(tmp_path: Path) -> None:
@@ -84,12 +89,13 @@ def test_twenty_late_joins_under_load_all_get_the_cached_head(tmp_path: Path) ->
                 wait_for("the device's telemetry", lambda: latest[0] > 0, 20.0)
                 t0 = time.monotonic()
                 for i in range(JOINS):
-                    at, ticks, dup = _join(endpoint(port), tmp_path / f"r{i}.mcap", latest)
+                    at, ticks, dup, order = _join(endpoint(port), tmp_path / f"r{i}.mcap", latest)
                     head = max(0, at + LIVE_TICKS - CACHE_TICKS + 500)  # 1 s of slack
                     if not ticks or ticks[0] > head or len(ticks) != ticks[-1] - ticks[0] + 1:
                         first = ticks[0] if ticks else None
                         misses.append(f"join {i} at tick {at}: recorded from {first}, ≤ {head} due")
                     assert dup == 0, f"join {i}: {dup} batches recorded twice"
+                    assert order == sorted(order), f"join {i}: not in tick order: {order[:12]}"
                 elapsed = time.monotonic() - t0
             finally:
                 sub.undeclare()
