@@ -30,19 +30,15 @@ format: install
 typecheck: install
 	$(BIN)/mypy
 
-# Two runs. First every test that starts no real process and asserts no real-time promise, on
-# two workers (pytest-xdist, each module whole on one worker: its module fixtures once, slow
-# modules first). Then the tests marked `serial` (tests/conftest.py SERIAL: real processes on
-# Zenoh, the 500 Hz loop, CAN, the lab deployment) in one process: their timing assertions hold
-# on this 2-core machine when nothing else runs beside them, and two workers made them flaky (2
-# of 5 fresh-clone runs). PYTEST_ARGS goes to both (a run that selects none of one kind is fine).
-# The slowest tests of each are listed at the end: where make test's minutes go (goal: < 10).
+# One process by default: the timing assertions of the demo, lab and CAN tests hold on this
+# 2-core machine when nothing else runs beside them, and two workers made them flaky (2 of 5
+# fresh-clone runs). For a quicker local run: make test PYTEST_ARGS="-n 2 --dist loadscope"
+# (each module whole on one worker, its shared demo or session once; slow modules first).
+# The 20 slowest tests are listed at the end of each run: where make test's minutes go (the goal
+# is under 10).
 PYTEST_ARGS ?=
-PYTEST_WORKERS ?= 2
 pytest: install
-	$(BIN)/pytest -q --durations=10 -m "not serial" -n $(PYTEST_WORKERS) --dist loadscope $(PYTEST_ARGS) \
-		|| [ $$? -eq 5 ]
-	$(BIN)/pytest -q --durations=20 -m serial $(PYTEST_ARGS) || [ $$? -eq 5 ]
+	$(BIN)/pytest -q --durations=20 $(PYTEST_ARGS)
 
 test: lint typecheck pytest
 

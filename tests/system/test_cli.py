@@ -163,7 +163,6 @@ def test_sim_tune_eval_bad_arguments(args: list[str], needle: str) -> None:
     _assert_clean_error(negdamp("sim", "tune-eval", *args), needle)
 
 
-@pytest.mark.serial
 def test_device_holds_the_cpu_latency_request_or_refuses_cleanly(tmp_path: Path) -> None:
     # `--cpu-latency on`: the request is held for the run (and said so in the summary), or, where
     # not permitted, the device refuses to start with a clear error. `off` never makes it.
@@ -314,7 +313,6 @@ def test_every_command_s_numbers_are_range_checked_at_the_parser(
     assert not list(tmp_path.iterdir())  # refused before anything ran
 
 
-@pytest.mark.serial
 def test_record_and_replay_to_zenoh_warn_when_no_peer_is_there(
     short_recording: Path, tmp_path: Path
 ) -> None:
@@ -337,7 +335,6 @@ def test_record_and_replay_to_zenoh_warn_when_no_peer_is_there(
     assert progress[0].endswith(f"of {len(list(_telemetry(short_recording)))} messages sent")
 
 
-@pytest.mark.serial
 def test_ground_warns_when_no_peer_is_there(tmp_path: Path) -> None:
     """``ground`` pointed where nothing runs waited in silence (issue #17); now a named warning
     within 5 s (the run is 4.5 s long)."""
@@ -352,7 +349,6 @@ def test_ground_warns_when_no_peer_is_there(tmp_path: Path) -> None:
     ) in proc.stderr
 
 
-@pytest.mark.serial
 def test_paced_replay_to_rerun_shows_its_progress(short_recording: Path, tmp_path: Path) -> None:
     """A paced ``replay --to rerun`` was silent for its whole length (issue #17); now it reports
     as ``--to zenoh`` does, every 2 s."""

@@ -186,7 +186,6 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int, str, 
     return out, proc.returncode, first, err
 
 
-@pytest.mark.serial
 def test_demo_with_a_closed_stdout_saves_its_summary(demo_run) -> None:  # type: ignore[no-untyped-def]
     out, rc, first, err = demo_run
     assert first.startswith("negdamp demo:")
@@ -198,7 +197,6 @@ def test_demo_with_a_closed_stdout_saves_its_summary(demo_run) -> None:  # type:
     )
 
 
-@pytest.mark.serial
 def test_demo_shows_the_true_best_beta_beside_the_tuned(demo_run) -> None:  # type: ignore[no-untyped-def]
     from ground_station.cli.demo import format_summary  # noqa: PLC0415
     from ground_station.viewer.rrd import read_rrd  # noqa: PLC0415
@@ -224,7 +222,6 @@ def test_demo_shows_the_true_best_beta_beside_the_tuned(demo_run) -> None:  # ty
     assert set(col.values.ravel()) == {truth["terrains"]["level"]["best_beta"]}
 
 
-@pytest.mark.serial
 def test_demo_prints_a_live_status_line(demo_run) -> None:  # type: ignore[no-untyped-def]
     _, rc, _, err = demo_run
     assert rc == 0, err
@@ -244,7 +241,6 @@ def _listener() -> tuple[socket.socket, int]:
     return s, s.getsockname()[1]
 
 
-@pytest.mark.serial
 def test_demo_refuses_a_taken_endpoint_or_web_port(tmp_path: Path) -> None:
     s, port = _listener()
     with s:
@@ -268,7 +264,6 @@ def _wait_for(cond, timeout_s: float) -> None:  # type: ignore[no-untyped-def]
         time.sleep(0.1)
 
 
-@pytest.mark.serial
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
 def test_demo_stops_when_the_station_dies(tmp_path: Path) -> None:
     proc = subprocess.Popen(
@@ -297,7 +292,6 @@ def test_demo_stops_when_the_station_dies(tmp_path: Path) -> None:
     assert not any(Path(f"/proc/{k}").exists() for k in children)  # the device stopped too
 
 
-@pytest.mark.serial
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
 def test_a_terminated_demo_stops_its_children(tmp_path: Path) -> None:
     """SIGTERM to the demo (what `timeout` and systemd send) stops the station and the device

@@ -156,7 +156,6 @@ def test_bad_rerun_options_are_clear_errors(args: list[str], needle: str, tmp_pa
     assert needle in proc.stderr
 
 
-@pytest.mark.serial
 def test_serve_on_a_busy_port_is_a_clear_error(tmp_path: Path) -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -190,7 +189,6 @@ def test_replay_to_rerun_off_is_refused(tmp_path: Path) -> None:
     assert "shows nothing" in proc.stderr
 
 
-@pytest.mark.serial
 @pytest.mark.slow
 def test_serve_mode_answers_http_and_a_second_process_receives_the_stream(
     tmp_path: Path,
