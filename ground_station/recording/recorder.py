@@ -253,15 +253,29 @@ class _Joining:
     until_ns: int
     held: list[tuple[int, int, bytes, msgspec.Struct]] = field(default_factory=list)
     """(tick0, received_ns, payload, batch) in arrival order."""
+    covered: int = 0
+    """Ticks 0 … ``covered`` − 1 are held without a hole."""
+    ahead: dict[int, int] = field(default_factory=dict)
+    """Held batches beyond a hole: first tick → end."""
+    end: int = 0
+    """The end of the latest batch held."""
+
+    def hold(self, tick0: int, received_ns: int, payload: bytes, batch: msgspec.Struct) -> None:
+        """Keep one batch; what runs on from tick 0 is followed as it comes, so a whole cached
+        head (1 000 batches) costs a dictionary step a batch, not a sort."""
+        self.held.append((tick0, received_ns, payload, batch))
+        stop = tick0 + len(batch.t_s)  # type: ignore[attr-defined]
+        self.end = max(self.end, stop)
+        if tick0 > self.covered:
+            self.ahead[tick0] = max(stop, self.ahead.get(tick0, 0))
+            return
+        self.covered = max(self.covered, stop)
+        while (nxt := self.ahead.pop(self.covered, None)) is not None:
+            self.covered = max(self.covered, nxt)
 
     def complete(self) -> bool:
         """The held batches run from tick 0 to the latest without a hole."""
-        nxt = 0
-        for tick0, _, _, batch in sorted(self.held, key=lambda h: h[0]):
-            if tick0 > nxt:
-                return False
-            nxt = max(nxt, tick0 + len(batch.t_s))  # type: ignore[attr-defined]
-        return True
+        return self.covered >= self.end
 
 
 class Recorder:
@@ -362,7 +376,7 @@ class Recorder:
                 self._record(key, payload, received_ns, msg, None)
                 return
             j = self._joining[key] = _Joining(received_ns + int(JOIN_HOLD_S * 1e9))
-        j.held.append((tick0, received_ns, payload, msg))  # type: ignore[arg-type]
+        j.hold(tick0, received_ns, payload, msg)  # type: ignore[arg-type]
         if received_ns >= j.until_ns or j.complete():
             self._release(key)
 
