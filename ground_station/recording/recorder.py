@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, cast
 
 import msgspec
 import zenoh
@@ -251,8 +251,8 @@ class _Joining:
     in tick order (:meth:`Recorder._release`)."""
 
     until_ns: int
-    held: list[tuple[int, int, bytes, msgspec.Struct]] = field(default_factory=list)
-    """(tick0, received_ns, payload, batch) in arrival order."""
+    held: list[tuple[int, bytes, protocol.TelemetryBatch]] = field(default_factory=list)
+    """(received_ns, payload, batch) in arrival order."""
     covered: int = 0
     """Ticks 0 … ``covered`` − 1 are held without a hole."""
     ahead: dict[int, int] = field(default_factory=dict)
@@ -260,11 +260,12 @@ class _Joining:
     end: int = 0
     """The end of the latest batch held."""
 
-    def hold(self, tick0: int, received_ns: int, payload: bytes, batch: msgspec.Struct) -> None:
+    def hold(self, received_ns: int, payload: bytes, batch: protocol.TelemetryBatch) -> None:
         """Keep one batch; what runs on from tick 0 is followed as it comes, so a whole cached
         head (1 000 batches) costs a dictionary step a batch, not a sort."""
-        self.held.append((tick0, received_ns, payload, batch))
-        stop = tick0 + len(batch.t_s)  # type: ignore[attr-defined]
+        self.held.append((received_ns, payload, batch))
+        tick0 = batch.tick0
+        stop = tick0 + len(batch)
         self.end = max(self.end, stop)
         if tick0 > self.covered:
             self.ahead[tick0] = max(stop, self.ahead.get(tick0, 0))
@@ -358,6 +359,20 @@ class Recorder:
         ):
             self.duplicates += 1
             return
+        self._put(key, payload, received_ns, msg, bad)
+
+    def _put(
+        self,
+        key: str,
+        payload: bytes,
+        received_ns: int,
+        msg: msgspec.Struct | None,
+        bad: tuple[str, str] | None,
+    ) -> None:
+        """Write one message to the file (counted as dropped once recording has stopped)."""
+        if self.error is not None:
+            self.dropped += 1
+            return
         try:
             self.sink.write(key, payload, received_ns, _publish_time_ns(payload, msg), bad)
         except OSError as exc:  # disk full, device gone: stop recording, keep tuning
@@ -368,15 +383,15 @@ class Recorder:
         tick is written as it comes. One joined running is held until its cached head has come
         (or :data:`JOIN_HOLD_S`), so that the file holds the session in tick order: the head can
         arrive after the first live batch (:class:`~shared.transport.CachedHeads`)."""
-        tick0 = msg.tick0  # type: ignore[union-attr]
+        msg = cast(protocol.TelemetryBatch, msg)  # what the telemetry key's codec decodes
         j = self._joining.get(key)
         if j is None:
-            if tick0 == 0:
+            if msg.tick0 == 0:
                 self._joined.add(key)
                 self._record(key, payload, received_ns, msg, None)
                 return
             j = self._joining[key] = _Joining(received_ns + int(JOIN_HOLD_S * 1e9))
-        j.hold(tick0, received_ns, payload, msg)  # type: ignore[arg-type]
+        j.hold(received_ns, payload, msg)
         if received_ns >= j.until_ns or j.complete():
             self._release(key)
 
@@ -389,19 +404,13 @@ class Recorder:
         self._joined.add(key)
         seen = self._seen.setdefault(key, _Seen())
         unique = []
-        for h in sorted(j.held, key=lambda h: (h[0], h[1])):
-            if seen.first(h[2]):
+        for h in sorted(j.held, key=lambda h: (h[2].tick0, h[0])):
+            if seen.first(h[1]):
                 unique.append(h)
             else:
                 self.duplicates += 1
-        for (_, _, payload, msg), t_ns in zip(unique, sorted(h[1] for h in unique), strict=True):
-            if self.error is not None:
-                self.dropped += 1
-                continue
-            try:
-                self.sink.write(key, payload, t_ns, _publish_time_ns(payload, msg), None)
-            except OSError as exc:
-                self._stopped(exc)
+        for (_, payload, msg), t_ns in zip(unique, sorted(h[0] for h in unique), strict=True):
+            self._put(key, payload, t_ns, msg, None)
 
     def _release_due(self, now_ns: int, everything: bool = False) -> None:
         for key in [k for k, j in self._joining.items() if everything or now_ns >= j.until_ns]:

@@ -123,26 +123,26 @@ def test_a_joining_device_is_complete_once_its_batches_run_from_tick_0_without_a
     from ground_station.recording.recorder import _Joining  # noqa: PLC0415
 
     j = _Joining(until_ns=0)
-    j.hold(500, 1, b"", _batch(500))  # the first live batch
+    j.hold(1, b"", _batch(500))  # the first live batch
     for t0 in (20, 0, 30):
-        j.hold(t0, 2, b"", _batch(t0))
+        j.hold(2, b"", _batch(t0))
         assert not j.complete()  # 10 … 19 missing
-    j.hold(0, 3, b"", _batch(0))  # a repeat
+    j.hold(3, b"", _batch(0))  # a repeat
     for t0 in range(40, 500, 10):
-        j.hold(t0, 4, b"", _batch(t0))
+        j.hold(4, b"", _batch(t0))
     assert not j.complete()  # still 10 … 19
-    j.hold(10, 5, b"", _batch(10))
+    j.hold(5, b"", _batch(10))
     assert j.complete()
-    j.hold(520, 6, b"", _batch(520))  # a live batch past a new hole (510 … 519)
+    j.hold(6, b"", _batch(520))  # a live batch past a new hole (510 … 519)
     assert not j.complete()
-    j.hold(510, 7, b"", _batch(510, 5))  # a short batch (the device ended one early) …
-    j.hold(515, 8, b"", _batch(515, 5))  # … and the rest of those ticks
+    j.hold(7, b"", _batch(510, 5))  # a short batch (the device ended one early) …
+    j.hold(8, b"", _batch(515, 5))  # … and the rest of those ticks
     assert j.complete()
     assert len(j.held) == 55  # every batch kept, the repeat too (written once on release)
 
     head = _Joining(until_ns=0)
     for t0 in range(10_000, 0, -10):  # a whole cache, newest first, then its first batch
-        head.hold(t0, 0, b"", _batch(t0))
+        head.hold(0, b"", _batch(t0))
         assert not head.complete()
-    head.hold(0, 0, b"", _batch(0))
+    head.hold(0, b"", _batch(0))
     assert head.complete()
