@@ -83,12 +83,13 @@ def _print_report(rep: DeviceReport) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    # Heavy (scipy, matplotlib, mcap, numpy): only when it runs, so that --help is instant.
+    # Heavy (scipy, matplotlib, mcap, numpy): only when it runs, so that --help is instant; and
+    # the report's (scipy, matplotlib: ~2 s on the 2-vCPU lab machine) only once the recording
+    # and the calorimetry files have been read, so that a bad one is named at once.
     from ground_station.analysis import calorimetry  # noqa: PLC0415
     from ground_station.output import run_dir, write_json  # noqa: PLC0415
     from ground_station.recording.quarantine import Skipped  # noqa: PLC0415
     from ground_station.recording.reader import load  # noqa: PLC0415
-    from ground_station.report.report import analyze_device, write_csv, write_html  # noqa: PLC0415
 
     if not 20.0 <= args.mass <= 250.0:
         raise NegdampError(f"--mass must be a body mass in kg (20–250), got {args.mass}")
@@ -101,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
         raise NegdampError(f"{path}: no telemetry in this recording")
     metabolic = _metabolic(args) if args.calorimetry else None
     out = run_dir(args.out, "analysis")
+    from ground_station.report.report import analyze_device, write_csv, write_html  # noqa: PLC0415
+
     reports = [analyze_device(r, args.mass, out) for r in recs.values()]
     for rep in reports:
         _print_report(rep)

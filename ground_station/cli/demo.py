@@ -113,8 +113,9 @@ def _check_ports(endpoint: str | None, view: live.Options) -> str:
 
 
 def plan_from_args(args: argparse.Namespace) -> demo.Plan:
-    """The run the options ask for; a bad file, value or taken port fails here, not in a child."""
-    from ground_station import demo  # noqa: PLC0415
+    """The run the options ask for; a bad file, value or taken port fails here, not in a child.
+    The files and options are checked before the demo's modules load (the simulator, SciPy and
+    the report's plotting: ~3 s on the 2-vCPU lab machine), so a bad one is named at once."""
     from ground_station.output import run_dir  # noqa: PLC0415
 
     course: CourseConfig = load_toml(args.course, CourseConfig) if args.course else default_course()
@@ -131,6 +132,8 @@ def plan_from_args(args: argparse.Namespace) -> demo.Plan:
         raise NegdampError(
             f"--backend {args.backend} runs one device, not --devices {args.devices}"
         )
+    from ground_station import demo  # noqa: PLC0415
+
     endpoint = _check_ports(args.endpoint, view)
     out = run_dir(args.out, "demo")
     if view.mode is live.Mode.SAVE and view.path is None:
@@ -241,13 +244,14 @@ def _truth(plan: demo.Plan) -> dict[str, Any] | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ground_station import demo  # noqa: PLC0415
     from ground_station.output import write_json  # noqa: PLC0415
 
     # SIGTERM (`timeout`, systemd, a closing terminal) ends the demo as Ctrl-C does: the
     # finally clauses stop its station and device instead of leaving them running.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     plan = plan_from_args(args)
+    from ground_station import demo  # noqa: PLC0415
+
     _say(
         f"negdamp demo: device ⇄ {'router ⇄ ' if plan.router else ''}ground station over Zenoh "
         f"on {plan.endpoint}; "

@@ -82,18 +82,21 @@ def load_config(args: argparse.Namespace) -> StationConfig:
 
 
 def options(args: argparse.Namespace) -> process.Options:
-    """The station process's options from the command line (the study folder is created)."""
+    """The station process's options from the command line (the study folder is created).
+    The options are checked before the station's modules load (Optuna, SciPy: ~2 s on the
+    2-vCPU lab machine) and before anything is created, so a bad one is named at once."""
     out = Path(args.out) if args.out else None
-    study_dir = Path(args.study_dir)
-    try:
-        study_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise NegdampError(f"cannot create study folder {study_dir}: {exc.strerror}") from None
     headless = (
         live.Options(live.Mode.SAVE, path=out / "session.rrd")
         if out
         else live.Options(live.Mode.OFF)
     )
+    view = live.options_from_args(args, headless)
+    study_dir = Path(args.study_dir)
+    try:
+        study_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise NegdampError(f"cannot create study folder {study_dir}: {exc.strerror}") from None
     record = None if args.no_record else (args.record or (out / "recording.mcap" if out else None))
     from ground_station.station import process  # noqa: PLC0415 (a fast --help)
 
@@ -104,7 +107,7 @@ def options(args: argparse.Namespace) -> process.Options:
         quiet=args.quiet,
         record=Path(record) if record else None,
         observe=args.observe,
-        view=live.options_from_args(args, headless),
+        view=view,
         summary=args.summary or args.json,
         status_every_s=args.status_every,
     )

@@ -284,23 +284,19 @@ def _print_treadmill_tables(res: experiments.TreadmillResult) -> None:
     print(f"\nMC change {res.mean_mc_change_pct:.1f}{sd} % (paper: −7.2 ± 2.6 %)")
 
 
-def _load_subject(path: str | None, seed: int) -> SubjectConfig:
-    from ground_station.offline import experiments  # noqa: PLC0415
-
-    if path:
-        return load_toml(path, SubjectConfig)
-    return experiments.draw_subjects(1, seed)[0]
-
-
 def _course(args: argparse.Namespace) -> int:
-    from device.sim.runner import simulate  # noqa: PLC0415
-    from ground_station.offline import experiments, figures  # noqa: PLC0415
     from ground_station.output import progress, run_dir, table  # noqa: PLC0415
     from shared.config import CourseConfig, default_course  # noqa: PLC0415
 
+    # The files and the output folder first: a bad one is named at once, before the simulator,
+    # SciPy and Matplotlib load (~2.5 s on the 2-vCPU lab machine).
     course: CourseConfig = load_toml(args.course, CourseConfig) if args.course else default_course()
-    subject = _load_subject(args.subject, args.seed)
+    given = load_toml(args.subject, SubjectConfig) if args.subject else None
     out = run_dir(args.out, "course")
+    from device.sim.runner import simulate  # noqa: PLC0415
+    from ground_station.offline import experiments, figures  # noqa: PLC0415
+
+    subject = given or experiments.draw_subjects(1, args.seed)[0]
     n = round(course.duration_s)
     controller = ControllerConfig()
     t0 = time.perf_counter()
@@ -344,10 +340,10 @@ def _course(args: argparse.Namespace) -> int:
 
 def _sweep_subjects(args: argparse.Namespace) -> list[SubjectConfig]:
     """The ``--subject`` files, else ``--subjects`` drawn with ``--subject-seed``."""
-    from ground_station.offline import experiments  # noqa: PLC0415
-
     if args.subject:
-        subjects = [load_toml(f, SubjectConfig) for f in args.subject]
+        subjects = [load_toml(f, SubjectConfig) for f in args.subject]  # a bad file: named now
+        from ground_station.offline import experiments  # noqa: PLC0415
+
         ids = [s.subject_id for s in subjects]
         if len(set(ids)) != len(ids) or experiments.POOLED in ids:
             raise NegdampError(
@@ -355,6 +351,8 @@ def _sweep_subjects(args: argparse.Namespace) -> list[SubjectConfig]:
                 f"{experiments.POOLED!r}, got {ids}"
             )
         return subjects
+    from ground_station.offline import experiments  # noqa: PLC0415
+
     seed = args.seed if args.subject_seed is None else args.subject_seed
     return experiments.draw_subjects(args.subjects, seed)
 
@@ -362,6 +360,7 @@ def _sweep_subjects(args: argparse.Namespace) -> list[SubjectConfig]:
 def _sweep(args: argparse.Namespace) -> int:
     import msgspec  # noqa: PLC0415
 
+    subjects = _sweep_subjects(args)  # a bad --subject file is named before the simulator loads
     from ground_station.offline import experiments, figures  # noqa: PLC0415
     from ground_station.output import progress, run_dir  # noqa: PLC0415
 
@@ -374,7 +373,6 @@ def _sweep(args: argparse.Namespace) -> int:
     tuner = TunerConfig()
     if args.w_jerk is not None:
         tuner = msgspec.structs.replace(tuner, w_jerk_s3_per_rad=args.w_jerk)
-    subjects = _sweep_subjects(args)
     terrains = [Terrain(t) for t in dict.fromkeys(args.terrains)]
     out = run_dir(args.out, "sweep")
     t0 = time.perf_counter()
