@@ -133,13 +133,18 @@ class ZenohLink:
         self.session = session
         self.device_id = device_id
         self.commands: collections.deque[Command] = collections.deque()
-        """Raw commands drained from Zenoh's channels, oldest first, validated by the loop."""
+        """Raw β commands drained from Zenoh's channel, oldest first, validated by the loop (mode
+        commands go to :attr:`priority`)."""
         self.overflow = 0
         """Commands dropped because the command queue was full."""
         self.too_large = 0
         """Commands dropped in :meth:`drain` because their payload was too large to copy."""
         self.priority: collections.deque[bytes] = collections.deque(maxlen=PRIORITY_QUEUE)
-        """Raw mode commands that may be a ``stop``, drained whole before :attr:`commands`."""
+        """Mode commands that decode (a ``stop`` among them), drained whole before
+        :attr:`commands`; never fuller than ``PRIORITY_QUEUE``, so none is ever pushed out."""
+        self.rejected: dict[str, int] = {}
+        """Mode payloads refused in :meth:`drain` because they do not decode, by reason (the
+        status adds them to the loop's own rejections)."""
         self._stations: dict[str, int | None] = {}
         """Live station tokens: key → the session's epoch (None: not a session key)."""
         self.station_epochs: frozenset[int] = frozenset()
@@ -190,18 +195,26 @@ class ZenohLink:
         clock, then more until ``now()`` (read every ``CLOCK_EVERY``) reaches ``until``. The
         floor is for a loop that runs late, with no slack before its next deadline: it still
         takes up a stop and a β every tick (a saturated fleet's commands waited seconds without
-        it, docs/benchmarks.md). Mode commands first, so only mode junk can stand between the
-        loop and a stop; β with what is left. Every sample taken is queued or counted."""
+        it, docs/benchmarks.md). Mode commands first, each decoded as it is taken, so no junk and
+        no β stands between the loop and a stop; β with what is left. Every sample taken is
+        queued or counted."""
         left = self._drain_modes(RECEIVE_PER_TICK, until, now)
         if left:
             self._drain_betas(left, until, now)
 
     def _drain_modes(self, left: int, until: float, now: Callable[[], float]) -> int:
-        """Drain the mode channel (see :meth:`drain`); returns what is left of the budget."""
+        """Drain the mode channel (see :meth:`drain`); returns what is left of the budget.
+
+        Each payload is decoded here (~1 µs): one that does not decode is counted by reason and
+        goes no further, so junk neither takes a place in a queue nor stands before a command;
+        one that does goes to :attr:`priority`, which the loop drains whole next tick (its
+        session and seq checked there). A full :attr:`priority` ends the drain of modes for this
+        tick, nothing pushed out: the rest waits in Zenoh's channel, in order, for the next."""
         recv = self._mode_rx.try_recv
-        commands, priority = self.commands, self.priority
+        priority, rejected = self.priority, self.rejected
+        decode = protocol.MODE_COMMAND.decode
         taken = 0
-        while taken < left:
+        while taken < left and len(priority) < PRIORITY_QUEUE:
             if taken and not taken % CLOCK_EVERY and now() >= until:
                 break
             sample = recv()
@@ -213,14 +226,13 @@ class ZenohLink:
                 self.too_large += 1
                 continue
             raw = payload.to_bytes()
-            if b'"stop"' in raw:  # may be a stop: the queue the loop drains whole, next tick
-                if len(priority) == PRIORITY_QUEUE:
-                    self.overflow += 1  # the oldest goes: a flood of them keeps the latest
-                priority.append(raw)
-            elif len(commands) >= COMMAND_QUEUE:
-                self.overflow += 1
-            else:
-                commands.append(("mode", raw))
+            try:
+                decode(raw)
+            except protocol.Rejected as exc:
+                reason = exc.reason.value
+                rejected[reason] = rejected.get(reason, 0) + 1
+                continue
+            priority.append(raw)
         return left - taken
 
     def _drain_betas(self, left: int, until: float, now: Callable[[], float]) -> None:

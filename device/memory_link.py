@@ -39,13 +39,16 @@ class MemoryLink:
         self.commands: collections.deque[tuple[str, bytes]] = collections.deque()
         """Raw ``(kind, payload)`` commands, oldest first, drained by the loop."""
         self.priority: collections.deque[bytes] = collections.deque(maxlen=PRIORITY_QUEUE)
-        """Raw mode commands, drained before :attr:`commands` (as the Zenoh link fills it)."""
+        """Raw mode commands, drained before :attr:`commands` (as the Zenoh link fills it with
+        those that decode)."""
         self.station_alive = station_alive
         self.station_epochs = frozenset(station_epochs)
         """The live station sessions whose commands the device accepts; the test sets it to play
         a session starting or ending."""
         self.overflow = 0
         self.too_large = 0
+        self.rejected: dict[str, int] = {}
+        """Always empty: nothing is decoded on the way in (the loop validates what it pops)."""
         self.dropped = 0
         """Always 0: a list never backs up (the counters are the interface's)."""
         self.messages: collections.deque[tuple[str, msgspec.Struct]] = collections.deque(

@@ -56,9 +56,10 @@ RECEIVE_PER_TICK = 2048
 """Delivered commands a link drains into its queues in one tick's slack at most (:meth:`Link.drain`;
 its time bound, ``IDLE_MARGIN_S`` before the next deadline, usually comes first: ~1 µs a sample)."""
 PRIORITY_QUEUE = 64
-"""Raw would-be stop commands a link holds between ticks (:attr:`Link.priority`), in a queue of
-their own that the loop drains whole every tick before the others: a flood of anything else never
-delays or pushes out a stop; full, it drops its oldest (counted), so the newest stays."""
+"""Mode commands that decode (a stop among them) a link holds between ticks (:attr:`Link.priority`),
+in a queue of their own that the loop drains whole every tick before the others: a flood of β or
+of junk never delays or pushes out a stop. The link stops taking mode commands while it is full
+(they wait, in order, in the network's channel), so none already in it is ever dropped."""
 _ASSIST = int(LawMode.ASSIST)
 _TRANSPARENT = int(LawMode.TRANSPARENT)
 _BETA_RAMP = int(DeviceFlag.BETA_RAMP)
@@ -88,8 +89,12 @@ class Link(Protocol):
     """Raw ``(kind, payload)`` commands put here by :meth:`drain`, oldest first; the loop takes
     at most ``COMMANDS_PER_TICK`` a tick."""
     priority: collections.deque[bytes]
-    """Raw mode commands that may be a ``stop``, bounded and drained whole every tick before
-    :attr:`commands`: a flood of anything else never holds up, or pushes out, a ``stop``."""
+    """Raw mode commands (a ``stop`` among them), at most ``PRIORITY_QUEUE``, drained whole every
+    tick before :attr:`commands`: a flood of anything else never holds up, or pushes out, a
+    ``stop``."""
+    rejected: dict[str, int]
+    """Commands the link refused itself (they did not decode), by :class:`Reason` value: the
+    status counts them with the loop's own rejections."""
     station_alive: bool | None
     """True while a ground station's liveliness token is alive; None before any was seen."""
     station_epochs: frozenset[int]
@@ -470,6 +475,8 @@ class DeviceCore:
         work = sorted(self.work_us[-2000:]) or [0.0]
         self._status_seq += 1
         rejected = dict(self.counters.rejected)
+        for reason, n in self.link.rejected.items():
+            rejected[reason] = rejected.get(reason, 0) + n
         if self.link.overflow:
             rejected["overflow"] = self.link.overflow
         if self.link.too_large:

@@ -18,6 +18,7 @@ from device.memory_link import MemoryLink
 from device.runtime import (
     COMMANDS_PER_TICK,
     IDLE_MARGIN_S,
+    PRIORITY_QUEUE,
     RECEIVE_PER_TICK,
     WORK_BIN_US,
     WORK_KEPT,
@@ -473,7 +474,13 @@ def test_a_fleet_s_links_share_one_publisher_and_each_close_flushes_its_own(
 
 
 def _counted(link: ZenohLink) -> int:
-    return len(link.commands) + len(link.priority) + link.overflow + link.too_large
+    return (
+        len(link.commands)
+        + len(link.priority)
+        + link.overflow
+        + link.too_large
+        + sum(link.rejected.values())
+    )
 
 
 def test_a_stop_behind_a_flood_is_drained_first_and_every_sample_is_counted(
@@ -481,7 +488,8 @@ def test_a_stop_behind_a_flood_is_drained_first_and_every_sample_is_counted(
 ) -> None:
     """β junk first, then mode junk, then a stop, then more of both: the stop is in the priority
     queue after the drains that pass the mode junk ahead of it (none of the β junk), and every
-    sample drained is queued or counted (overflow beyond the command queue, too large)."""
+    sample drained is queued or counted (mode junk rejected by reason at the drain, overflow
+    beyond the command queue, too large)."""
     session, link = zlink
     junk = b'{"v":1,"junk":1}'
     for _ in range(3000):
@@ -507,9 +515,49 @@ def test_a_stop_behind_a_flood_is_drained_first_and_every_sample_is_counted(
         drains += 1
         assert drains <= 8  # ceil(8002 / 2048): the channels are bounded per drain
     assert _counted(link) == total
-    assert len(link.commands) == COMMAND_QUEUE  # the first of the flood, in order …
-    assert link.commands[0][0] == "mode"  # … mode before β, whatever came first
-    assert link.overflow == total - COMMAND_QUEUE - 2  # … the rest counted as overflow
+    assert link.rejected == {"schema": 3500}  # every mode junk, counted where it was refused
+    assert len(link.commands) == COMMAND_QUEUE  # the first of the β flood, in order …
+    assert {kind for kind, _ in link.commands} == {"beta"}  # … none of the mode junk queued
+    assert link.overflow == 4000 - COMMAND_QUEUE  # … the rest counted as overflow
+
+
+def test_junk_or_forged_stops_behind_a_stop_never_push_it_out(
+    zlink: tuple[zenoh.Session, ZenohLink],
+) -> None:
+    """A stop, then 200 payloads that merely contain "stop" and 200 well-formed stops of an
+    invented session, all in one drain's reach: the junk is refused at the drain; the priority
+    queue fills to PRIORITY_QUEUE and the drain takes no more modes until the loop has emptied
+    it, so the real stop is never pushed out; the device applies it and rejects the forgeries as
+    stale; every sample is counted."""
+    session, link = zlink
+    real = mode_cmd(1, "stop")[1]
+    forged = protocol.MODE_COMMAND.encode(
+        protocol.ModeCommand(seq=1, t_mono_s=0.0, epoch=999, mode=protocol.Mode.STOP)
+    )
+    session.put(keys.cmd_mode("t1"), real)
+    for _ in range(200):
+        session.put(keys.cmd_mode("t1"), b'{"junk":"stop"}')
+        session.put(keys.cmd_mode("t1"), forged)
+    link.drain(1.0, lambda: 0.0)
+    assert len(link.priority) == PRIORITY_QUEUE
+    assert link.priority[0] == real
+    assert link.overflow == 0
+    # The loop: a device on a memory link that is handed what this link queued, tick by tick.
+    core, mem = make()
+    run(core, 0.1)
+    assert core.state is DeviceState.ASSISTING
+    popped = 0
+    for _ in range(20):
+        mem.priority.extend(link.priority)
+        popped += len(link.priority)
+        link.priority.clear()
+        core.step(core.tick * DT)
+        link.drain(1.0, lambda: 0.0)
+    assert core.state in (DeviceState.STOPPING, DeviceState.IDLE)
+    assert core.counters.accepted == 1  # the real stop
+    assert core.counters.rejected == {"stale": 200}  # every forged one, none dropped
+    assert link.rejected == {"schema": 200}
+    assert popped == 201
 
 
 def test_the_drain_keeps_to_its_time_bound(zlink: tuple[zenoh.Session, ZenohLink]) -> None:
