@@ -22,6 +22,11 @@ from collections.abc import Callable
 ROOT = "negdamp"
 STATION_SEGMENT = "_station"
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+_EPOCH = re.compile(r"[0-9]{1,19}")
+"""ASCII digits only (``str.isdigit`` also takes ``²`` and ``١٢٣``, which ``int`` then parses or
+refuses)."""
+MAX_EPOCH = 2**63 - 1
+"""The largest epoch the protocol carries (its ``Count``)."""
 
 
 def check_id(kind: str, value: str) -> str:
@@ -67,9 +72,12 @@ def station_session(key: str) -> tuple[str, int] | None:
     parts = key.split("/")
     if len(parts) != 5 or parts[:2] != [ROOT, STATION_SEGMENT] or parts[3] != "alive":
         return None
-    if not _ID.match(parts[2]) or not parts[4].isdigit() or len(parts[4]) > 19:
+    if not _ID.match(parts[2]) or not _EPOCH.fullmatch(parts[4]):
         return None
-    return parts[2], int(parts[4])
+    epoch = int(parts[4])
+    # An epoch travels in the status's station_epochs and in commands (a protocol Count): one
+    # above 2⁶³ − 1 would make every status that lists it undecodable.
+    return (parts[2], epoch) if epoch <= MAX_EPOCH else None
 
 
 ALL = f"{ROOT}/**"

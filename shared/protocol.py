@@ -91,6 +91,23 @@ class TelemetryBatch(_Msg, frozen=True):
     """Device state per sample (:class:`DeviceState` value)."""
     truth: Truth | None = None
 
+    def __post_init__(self) -> None:
+        # One entry per tick in every column (and in the truth's), at least one tick: a batch
+        # whose columns differ in length is refused when it is decoded (``schema``), as no
+        # reader could line its samples up (it would index past a short column).
+        n = len(self.t_s)
+        if n == 0:
+            raise ValueError("a telemetry batch holds at least one sample, `t_s` is empty")
+        for name in SAMPLE_FIELDS:
+            k = len(getattr(self, name))
+            if k != n:
+                raise ValueError(f"`{name}` has {k} samples, `t_s` {n}: one per tick in each")
+        if self.truth is not None:
+            for name in TRUTH_FIELDS:
+                k = len(getattr(self.truth, name))
+                if k != n:
+                    raise ValueError(f"`truth.{name}` has {k} samples, `t_s` {n}")
+
     def __len__(self) -> int:
         return len(self.t_s)
 

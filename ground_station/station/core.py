@@ -31,7 +31,9 @@ samples' own clock.
 
 from __future__ import annotations
 
+import collections
 import logging
+import math
 import statistics
 import time
 from array import array
@@ -48,7 +50,7 @@ from ground_station.station.syncer import JournalSyncer
 from ground_station.station.windowing import STAGGER_S, Context, Feed, Window
 from ground_station.tuner.tuner import Tuner
 from shared import protocol
-from shared.config import StationConfig
+from shared.config import ControllerConfig, StationConfig
 
 log = logging.getLogger("negdamp.ground")
 
@@ -61,6 +63,10 @@ see this station and it refuses its commands. A token reaches a connected device
 LATE_S = 0.5
 """A batch this late was held up (live ones take ~1 ms): counted in ``late_batches``, kept out of
 the latency figures (which are the link's, not a recovery's)."""
+OFFSET_MEMORY_S = 60.0
+"""How long the fastest batch stays the yardstick of lateness (:meth:`StationCore._held`):
+longer than the device's cache of 20 s, so a batch recovered after any outage it can recover
+from is measured against the batches before the outage."""
 OUTAGE_LATENESS_S = 2.0
 """A batch this late was held up by an outage: the window it falls in is failed. Less is a slow
 or lossy link, not an outage: TCP's retransmission stalls at 10 % loss reach ~1.3 s
@@ -89,6 +95,19 @@ ROUND_TRIP_STAGES = ("tell", "ask", "publish", "deliver", "report")
 telemetry showing the next β), window by window: their sum is the round trip exactly (one
 clock's consecutive readings). ``journal`` runs beside ``deliver``; ``close`` and ``score`` come
 before the round trip's start."""
+
+
+def _loop_hz_bounds() -> tuple[float, float]:
+    """The loop rates a device can be configured to (``ControllerConfig.loop_hz``'s bounds)."""
+    info = msgspec.inspect.type_info(ControllerConfig)
+    t = next(f.type for f in getattr(info, "fields", ()) if f.name == "loop_hz")
+    lo, hi = getattr(t, "ge", None), getattr(t, "le", None)
+    if lo is None or hi is None:  # pragma: no cover (a change to ControllerConfig)
+        raise TypeError(f"ControllerConfig.loop_hz must have bounds, has {t}")
+    return float(lo), float(hi)
+
+
+_LOOP_HZ = _loop_hz_bounds()
 RATE_SPACINGS = 1000
 """Sample spacings the loop-rate estimate is the median of (2 s at 500 Hz)."""
 FIELDS = (
@@ -189,8 +208,12 @@ class LoopRate:
             self._last = (b.tick0 + len(t) - 1, t[-1])
         positive = [s for s in self.spacings if s > 0.0]
         # The median spacing is the loop period within microseconds (a late tick makes one long
-        # and the next short); rounded to whole Hz, the configured rates' resolution.
-        self._estimate = float(round(1.0 / statistics.median(positive))) if positive else None
+        # and the next short); rounded to whole Hz, the configured rates' resolution. Only a rate
+        # a device can be configured to run at counts (ControllerConfig.loop_hz): clocks that say
+        # 0 Hz or 10¹⁵ Hz (a broken or hostile sender) leave the rate unknown, and the windows
+        # wait for the device's configuration, rather than make windows of 1 sample or none.
+        hz = 1.0 / statistics.median(positive) if positive else math.inf
+        self._estimate = float(round(hz)) if _LOOP_HZ[0] <= hz <= _LOOP_HZ[1] else None
 
     @property
     def hz(self) -> float | None:
@@ -249,8 +272,12 @@ class DeviceTrack:
     window_count: int = 0
     late_batches: int = 0
     """Batches that arrived more than LATE_S after the fastest (held up, or recovered)."""
-    min_offset: float = float("inf")
-    """Least (station clock − device clock) seen: latency + the clocks' difference."""
+    offsets: collections.deque[tuple[float, float]] = field(default_factory=collections.deque)
+    """(arrival, station clock − device clock) of the batches of the last
+    :data:`OFFSET_MEMORY_S` that no later one undercuts: the first is their least, latency + the
+    clocks' difference (a sliding minimum; a device restarted from seq 1 starts it again)."""
+    last_offset: float | None = None
+    """The offset of the device's latest batch."""
     rate: LoopRate = field(default_factory=LoopRate)
     unseen_since: float | None = None
     """Since when the device's status has not listed this station's session (None: it does)."""
@@ -502,8 +529,7 @@ class StationCore:
         # the recording, but the window spanning the outage fails (paper §II-B: one uninterrupted
         # window per trial). Observing (a replay) judges nothing.
         offset = now - b.t_mono_s
-        tr.min_offset = min(tr.min_offset, offset)
-        held = offset - tr.min_offset
+        held = self._held(tr, b, now, offset)
         late = tr.commands and held > LATE_S
         if late:
             tr.late_batches += 1
@@ -519,6 +545,28 @@ class StationCore:
         if self.keep:
             self._store(tr, b)
         self._advance_window(tr, b, now, bool(gap), late and held > OUTAGE_LATENESS_S)
+
+    @staticmethod
+    def _held(tr: DeviceTrack, b: protocol.TelemetryBatch, now: float, offset: float) -> float:
+        """How much later than the fastest batch of the last :data:`OFFSET_MEMORY_S` this one
+        came. Over a window, not all time: one batch whose clock claims the far future (a
+        forgery, or a device host's clock that stepped) would otherwise make every later batch
+        look held up for the rest of the session, each window failed as an outage."""
+        q = tr.offsets
+        if b.seq == 1 and tr.last_seq:  # the device restarted: its clock may have too
+            q.clear()
+            tr.last_offset = None
+        # A batch counts toward the least only with the one before it (the larger of the two):
+        # one batch alone that claims to be early sets nothing, a real step (a clock that
+        # stepped, a host resumed) is taken up with its second batch.
+        pair = math.inf if tr.last_offset is None else max(offset, tr.last_offset)
+        tr.last_offset = offset
+        while q and q[-1][1] >= pair:
+            q.pop()
+        q.append((now, pair))
+        while q[0][0] < now - OFFSET_MEMORY_S:
+            q.popleft()
+        return max(0.0, offset - q[0][1])  # (0 until a pair has set a least)
 
     def _store(self, tr: DeviceTrack, b: protocol.TelemetryBatch) -> None:
         columns.append(tr.store, b, FIELDS, ("terrain",), {"terrain": np.int8})

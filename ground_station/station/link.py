@@ -49,6 +49,10 @@ log = logging.getLogger("negdamp.ground")
 
 T = TypeVar("T", bound=msgspec.Struct)
 
+LOGGED_PER_REASON = 20
+"""Refused (or unhandled) messages logged one by one, per reason; after these, one in
+:data:`LOG_EVERY` (every one is counted)."""
+LOG_EVERY = 1000
 CONFIG_TIMEOUT_S = 10.0
 """How long a device's configuration query stays open."""
 
@@ -119,6 +123,8 @@ class Station:
             observe=observe, background_sync=True,
         )  # fmt: skip
         self.rejected: dict[str, int] = {}
+        self.errors = 0
+        """Messages whose handling raised (:meth:`_handle`): dropped, counted, logged."""
         self.unrecovered: dict[str, int] = {}
         """Telemetry batches Zenoh could not recover (beyond the device's cache), per device."""
         self._asked: set[str] = set()
@@ -205,8 +211,20 @@ class Station:
         key = str(getattr(miss.source, "zid", miss.source))
         self.unrecovered[key] = self.unrecovered.get(key, 0) + int(miss.nb)
 
-    def _reject(self, reason: Reason) -> None:
-        self.rejected[reason.value] = self.rejected.get(reason.value, 0) + 1
+    def _reject(self, reason: Reason, what: str = "", detail: object = "") -> None:
+        """Count a refused message by reason; log the first :data:`LOGGED_PER_REASON` of each
+        reason, then one line in :data:`LOG_EVERY` (a flood must not flood the log too)."""
+        n = self.rejected.get(reason.value, 0) + 1
+        self.rejected[reason.value] = n
+        if n <= LOGGED_PER_REASON or not n % LOG_EVERY:
+            log.warning(
+                "%s rejected (%s, %d so far)%s%s",
+                what or "message",
+                reason.value,
+                n,
+                ": " if detail else "",
+                detail,
+            )
 
     def _device(self, sample: zenoh.Sample) -> str | None:
         """The device a sample's key names, if this station serves it."""
@@ -247,11 +265,10 @@ class Station:
         try:
             b = protocol.TELEMETRY.decode(sample.payload.to_bytes())
         except Rejected as exc:
-            self._reject(exc.reason)
-            log.warning("telemetry from %s rejected: %s", dev, exc)
+            self._reject(exc.reason, f"telemetry from {dev}", exc.detail)
             return
         if b.device_id != dev:
-            self._reject(Reason.WRONG_DEVICE)
+            self._reject(Reason.WRONG_DEVICE, f"telemetry on {dev}'s key", f"names {b.device_id}")
             return
         if dev in self._joined or self.core.observe:
             self._deliver(dev, b)
@@ -281,15 +298,22 @@ class Station:
                     self._deliver(dev, j.batches[seq])
 
     def _decode(self, sample: zenoh.Sample, codec: protocol.Codec[T]) -> tuple[str, T] | None:
-        """(device, message) of a served device's sample; None if not served or rejected."""
+        """(device, message) of a served device's sample; None if not served or rejected (a
+        message that names another device than its key does is ``wrong_device``)."""
         dev = self._device(sample)
         if dev is None:
             return None
+        what = f"{codec.kind.__name__} on {dev}'s key"
         try:
-            return dev, codec.decode(sample.payload.to_bytes())
+            msg = codec.decode(sample.payload.to_bytes())
         except Rejected as exc:
-            self._reject(exc.reason)
+            self._reject(exc.reason, what, exc.detail)
             return None
+        named = getattr(msg, "device_id", dev)
+        if named != dev:
+            self._reject(Reason.WRONG_DEVICE, what, f"names {named!r}")
+            return None
+        return dev, msg
 
     def on_status(self, sample: zenoh.Sample) -> None:
         got = self._decode(sample, protocol.STATUS)
@@ -302,11 +326,10 @@ class Station:
         self._seen(dev)
 
     def on_event(self, sample: zenoh.Sample) -> None:
-        try:
-            ev = protocol.EVENT.decode(sample.payload.to_bytes())
-        except Rejected as exc:
-            self._reject(exc.reason)
+        got = self._decode(sample, protocol.EVENT)
+        if got is None:
             return
+        ev = got[1]
         log.info("%s %s: %s", ev.device_id, ev.code, ev.message)
         if self.viewer is not None:
             self.viewer.event(ev)
@@ -335,13 +358,24 @@ class Station:
         if got is not None:
             self.core.command(*got)
 
+    def _handle(self, handler: Callable[..., None], *args: Any) -> None:
+        """One message to its handler. A message that still makes one raise (a case no check
+        foresaw) is dropped, counted (``errors`` in the summary) and logged with its traceback
+        (the first :data:`LOGGED_PER_REASON`): it costs the session nothing else."""
+        try:
+            handler(*args)
+        except Exception:
+            self.errors += 1
+            if self.errors <= LOGGED_PER_REASON or not self.errors % LOG_EVERY:
+                log.exception("a message could not be handled (%d so far); dropped", self.errors)
+
     def poll(self) -> int:
         """Handle everything queued; returns how many messages were handled."""
         n = 0
         while self._configs:
             self.on_config(*self._configs.popleft())
         while self._heads:
-            self.on_telemetry(self._heads.popleft(), head=True)
+            self._handle(self.on_telemetry, self._heads.popleft(), True)
             n += 1
         for sub, handler in (
             (self._alive, self.on_alive),
@@ -350,7 +384,7 @@ class Station:
             (self._events, self.on_event),
         ):
             while (s := sub.try_recv()) is not None:
-                handler(s)
+                self._handle(handler, s)
                 n += 1
         if self._joining:
             self._release_joined()
@@ -365,6 +399,7 @@ class Station:
         return {
             "station_id": self.cfg.station_id,
             "rejected": self.rejected,
+            "errors": self.errors,
             "unrecovered_batches": self.unrecovered,
             "devices": {dev: self.core.device_summary(tr) for dev, tr in self.tracks.items()},
         }

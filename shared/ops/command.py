@@ -140,6 +140,7 @@ def _command(session: zenoh.Session, args: argparse.Namespace, station: str, epo
         for key, _ in _messages(args, epoch, 1)
     }
     seq, sent_at, seen, accepted0 = 0, -1.0, False, -1
+    refused = 0
     deadline = time.monotonic() + args.timeout
     try:
         while time.monotonic() < deadline:
@@ -147,7 +148,14 @@ def _command(session: zenoh.Session, args: argparse.Namespace, station: str, epo
             if s is None:
                 time.sleep(0.01)
             else:
-                st = protocol.STATUS.decode(s.payload.to_bytes())
+                try:
+                    st = protocol.STATUS.decode(s.payload.to_bytes())
+                except protocol.Rejected:
+                    refused += 1  # not the device's status (malformed or forged): not read
+                    continue
+                if st.device_id != args.device:
+                    refused += 1
+                    continue
                 if not seen and epoch in st.station_epochs:
                     seen, accepted0 = True, st.commands_accepted
                 if seq and _confirmed(args, st, accepted0):
@@ -169,6 +177,8 @@ def _command(session: zenoh.Session, args: argparse.Namespace, station: str, epo
         else "it never listed this session: not reachable, or this identity's liveliness token "
         "is denied"
     )
+    if refused:
+        why += f"; {refused} status messages on its key did not decode or named another device"
     print(
         f"negdamp command: {args.device} did not confirm within {args.timeout:g} s ({why})",
         file=sys.stderr,

@@ -9,17 +9,22 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
+from ground_station.bench import samples
 from ground_station.recording.reader import in_range
 from ground_station.station.core import ROUND_TRIP_STAGES, STAGES
 from shared import keys, protocol
+from shared.config import ZenohConfig
 from shared.protocol import DeviceFlag
+from shared.transport import open_session
 from tests.conftest import negdamp
 from tests.helpers.rerun_checks import check_session_rrd
 from tests.helpers.system import (
@@ -702,3 +707,38 @@ def test_operator_stop_and_resume_from_the_command_line(tmp_path: Path) -> None:
     )
     assert proc.returncode != 0
     assert "Traceback" not in proc.stderr
+
+
+def test_a_garbled_or_forged_status_does_not_stop_the_command_tool(tmp_path: Path) -> None:
+    """``negdamp command`` reads the device's status to see its command confirmed. Statuses on
+    the device's key that do not decode, or that name another device, are skipped and counted
+    (one such status used to end the tool with a traceback before it sent anything)."""
+    port = free_port()
+    peer = open_session(ZenohConfig(listen=[endpoint(port)]))
+    stop = threading.Event()
+    other = protocol.STATUS.encode(samples.status(device_id="exo2"))
+
+    def garble() -> None:
+        drop = zenoh.CongestionControl.DROP
+        pub = peer.declare_publisher(keys.status("exo1"), congestion_control=drop)
+        for _ in range(400):  # bounded: 20 s at most
+            if stop.wait(0.05):
+                break
+            pub.put(b'{"not": "a status"}')
+            pub.put(other)
+        pub.undeclare()
+
+    t = threading.Thread(target=garble, daemon=True)
+    t.start()
+    try:
+        proc = negdamp(
+            "command", "exo1", "stop", "--connect", endpoint(port), "--timeout", "2", timeout=60
+        )
+    finally:
+        stop.set()
+        t.join(10)
+        peer.close()
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "did not confirm within 2 s" in proc.stderr
+    assert "status messages on its key did not decode or named another device" in proc.stderr

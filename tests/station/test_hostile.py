@@ -1,0 +1,177 @@
+"""What a hostile (or broken) peer can send the ground station, and what it costs: nothing but a
+count and a log line (docs/reliability.md). Each case here once cost more: a batch whose columns
+differ in length ended the session; a sample clock of 0 Hz or 10¹⁵ Hz, or one batch from the far
+future, failed every later window; a status or event on one device's key naming another was
+taken as the other's; a station token with an epoch above 2⁶³ − 1 made every device status
+undecodable."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+import pytest
+
+from ground_station.bench import samples
+from ground_station.station.core import LoopRate
+from ground_station.station.link import Station
+from shared import keys, protocol
+from shared.config import StationConfig, ZenohConfig
+from shared.transport import open_session
+from tests.helpers.system import endpoint, free_port
+from tests.station.test_station import Clock, Walker, batch, tuning_core, walk
+
+
+@dataclass
+class _Payload:
+    data: bytes
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+@dataclass
+class _Sample:
+    """What the station reads of a ``zenoh.Sample``."""
+
+    key_expr: str
+    payload: _Payload
+
+
+@pytest.fixture
+def station(tmp_path: Path) -> Iterator[Station]:
+    """A station on a session of its own (no peer: samples are handed to it)."""
+    session = open_session(ZenohConfig(listen=[endpoint(free_port())]))
+    st = Station(StationConfig(), session, study_dir=tmp_path, out_dir=tmp_path, clock=Clock())
+    try:
+        yield st
+    finally:
+        st.close()
+        session.close()
+
+
+def _ragged(seq: int) -> bytes:
+    d = msgspec.to_builtins(batch(seq))
+    d["beta"] = d["beta"][:1]  # ten ticks, one β
+    return msgspec.json.encode(d)
+
+
+def test_a_batch_whose_columns_differ_is_refused_by_the_decoder() -> None:
+    with pytest.raises(protocol.Rejected, match="`beta` has 1 samples, `t_s` 10") as exc:
+        protocol.TELEMETRY.decode(_ragged(1))
+    assert exc.value.reason is protocol.Reason.SCHEMA
+    empty = msgspec.to_builtins(batch(1, n=1))
+    for name in protocol.SAMPLE_FIELDS:
+        empty[name] = []
+    with pytest.raises(protocol.Rejected, match="at least one sample"):
+        protocol.TELEMETRY.decode(msgspec.json.encode(empty))
+    short_truth = msgspec.to_builtins(batch(1))
+    short_truth["truth"] = {name: [0] * 9 for name in protocol.TRUTH_FIELDS}
+    with pytest.raises(protocol.Rejected, match="truth"):
+        protocol.TELEMETRY.decode(msgspec.json.encode(short_truth))
+
+
+def test_a_ragged_batch_and_a_handler_that_raises_cost_the_session_nothing(
+    station: Station,
+) -> None:
+    key = keys.telemetry("exo9")
+
+    def live(payload: bytes) -> None:  # what poll does with a sample of the live subscriber
+        station._handle(station.on_telemetry, _Sample(key, _Payload(payload)))
+
+    live(protocol.TELEMETRY.encode(batch(1)))
+    live(_ragged(2))
+    assert station.rejected == {"schema": 1}
+    assert station.tracks["exo9"].last_seq == 1
+    # A message that still makes the core raise (a case no check foresaw) is dropped and
+    # counted; the next is handled.
+    real = station.core.telemetry
+    calls = 0
+
+    def once(b: protocol.TelemetryBatch) -> None:
+        nonlocal calls
+        calls += 1
+        if calls == 1:
+            raise IndexError("a case no check foresaw")
+        real(b)
+
+    station.core.telemetry = once  # type: ignore[method-assign]
+    for seq in (2, 3):
+        live(protocol.TELEMETRY.encode(batch(seq)))
+    assert station.errors == 1
+    assert station.summary()["errors"] == 1
+    assert station.tracks["exo9"].last_seq == 3
+
+
+def test_a_status_or_event_naming_another_device_is_refused(
+    station: Station, tmp_path: Path
+) -> None:
+    st = samples.status(device_id="exo2")
+    station.on_status(_Sample(keys.status("exo1"), _Payload(protocol.STATUS.encode(st))))  # type: ignore[arg-type]
+    ev = protocol.Event(
+        seq=1, t_mono_s=0.0, device_id="exo2", level="error", code="state", message="forged"
+    )
+    station.on_event(_Sample(keys.events("exo1"), _Payload(protocol.EVENT.encode(ev))))  # type: ignore[arg-type]
+    assert station.rejected == {"wrong_device": 2}
+    assert "exo2" not in station.tracks
+    events = tmp_path / "events.jsonl"
+    assert not events.exists() or b"forged" not in events.read_bytes()
+    # The same messages on their own device's keys are taken.
+    station.on_status(_Sample(keys.status("exo2"), _Payload(protocol.STATUS.encode(st))))  # type: ignore[arg-type]
+    station.on_event(_Sample(keys.events("exo2"), _Payload(protocol.EVENT.encode(ev))))  # type: ignore[arg-type]
+    assert station.rejected == {"wrong_device": 2}
+    assert station.tracks["exo2"].last_status == st
+
+
+@pytest.mark.parametrize(
+    ("spacing_s", "hz"),
+    [(0.002, 500.0), (0.001, 1000.0), (5e-324, None), (1e-12, None), (10.0, None)],
+)
+def test_a_sample_clock_no_device_can_run_at_leaves_the_rate_unknown(
+    spacing_s: float, hz: float | None
+) -> None:
+    rate = LoopRate()
+    b = batch(1)
+    rate.add(msgspec.structs.replace(b, t_s=[i * spacing_s for i in range(len(b))]))
+    assert rate.hz == hz
+
+
+def test_one_batch_from_the_far_future_does_not_fail_the_windows_after_it(
+    tmp_path: Path,
+) -> None:
+    """A batch whose device clock claims 10¹⁰ s (in range for the wire, from a forger or a
+    broken clock) once made every later batch look 10¹⁰ s held up: each window failed as an
+    outage for the rest of the session. Now it sets no yardstick alone."""
+    core, out, clock = tuning_core(tmp_path)
+    dev = Walker(500.0)
+    try:
+        core.device_config(dev.device_id, 500.0)
+        first = dev.batch(clock)
+        core.telemetry(msgspec.structs.replace(first, t_mono_s=1e10))
+        walk(core, out, dev, clock, 20.0)
+        tr = core.tracks[dev.device_id]
+        assert tr.late_batches == 0
+        assert tr.windows_scored >= 4
+        assert "telemetry outage" not in tr.failed_reasons
+    finally:
+        core.close()
+
+
+@pytest.mark.parametrize(
+    ("epoch", "session"),
+    [
+        ("123", ("s1", 123)),
+        ("9223372036854775807", ("s1", 2**63 - 1)),
+        ("9223372036854775808", None),  # above the protocol's Count: no status could list it
+        ("9999999999999999999", None),
+        ("12²", None),  # str.isdigit() is True, int() refuses it
+        ("١٢٣", None),  # Arabic-Indic digits: int() would read 123
+        ("", None),
+    ],
+)
+def test_a_station_token_s_epoch_is_ascii_digits_within_the_protocol(
+    epoch: str, session: tuple[str, int] | None
+) -> None:
+    assert keys.station_session(f"negdamp/_station/s1/alive/{epoch}") == session
