@@ -428,6 +428,10 @@ class StationConfig(_Config, frozen=True):
     user_id: Name = "default"
     devices: Annotated[str, msgspec.Meta(pattern=r"^(\*|[A-Za-z0-9][A-Za-z0-9_.\-]{0,63})$")] = "*"
     """Which devices to tune: ``*`` for every device seen, or one device id."""
+    max_devices: Annotated[int, msgspec.Meta(ge=1, le=4096)] = 256
+    """The most devices one station follows (each has a study, open files and memory): a new
+    device id beyond it is ignored, counted (``devices_refused`` in the summary) and logged, so
+    ids invented on an open network cannot exhaust the station (docs/reliability.md)."""
     tuner: TunerConfig = msgspec.field(default_factory=TunerConfig)
     min_rom_rad: Annotated[float, msgspec.Meta(ge=0.0, le=2.0)] = 0.09
     """A window with less hip motion than this (≈5°) is standing still: failed, not scored."""

@@ -344,12 +344,32 @@ class StationCore:
         self.epoch = time.time_ns() // 1000
         self.cmd_seq = 0
         self.tracks: dict[str, DeviceTrack] = {}
+        self.devices_refused = 0
+        """Messages of new devices ignored because ``max_devices`` are followed already."""
         self.syncer = JournalSyncer(clock) if background_sync and not observe else None
 
     # --- devices ---------------------------------------------------------------------------
 
     def wants(self, device_id: str) -> bool:
-        return self.cfg.devices in ("*", device_id)
+        """This station serves the device: named by ``devices``, and followed already or with
+        room for it (``max_devices``; a new id beyond is refused, counted and logged)."""
+        if device_id in self.tracks:
+            return True
+        if self.cfg.devices not in ("*", device_id):
+            return False
+        if len(self.tracks) < self.cfg.max_devices:
+            return True
+        self.devices_refused += 1
+        n = self.devices_refused
+        if n <= 20 or not n % 1000:
+            log.warning(
+                "device %s ignored: this station follows %d devices already (max_devices; %d "
+                "messages of unknown devices ignored so far)",
+                device_id,
+                len(self.tracks),
+                n,
+            )
+        return False
 
     def _station_tuner(self, device_id: str) -> Tuner:
         # Synced right after each β is published (_next_trial).

@@ -400,6 +400,7 @@ class Station:
             "station_id": self.cfg.station_id,
             "rejected": self.rejected,
             "errors": self.errors,
+            "devices_refused": self.core.devices_refused,
             "unrecovered_batches": self.unrecovered,
             "devices": {dev: self.core.device_summary(tr) for dev, tr in self.tracks.items()},
         }

@@ -175,3 +175,28 @@ def test_a_station_token_s_epoch_is_ascii_digits_within_the_protocol(
     epoch: str, session: tuple[str, int] | None
 ) -> None:
     assert keys.station_session(f"negdamp/_station/s1/alive/{epoch}") == session
+
+
+def test_invented_device_ids_beyond_max_devices_are_ignored_and_counted(tmp_path: Path) -> None:
+    """Each device a station follows has a study, open files and memory: ids invented on an open
+    network (one status each) once opened a study apiece until the station ran out of file
+    descriptors. Beyond ``max_devices`` a new id is ignored and counted; the followed go on."""
+    session = open_session(ZenohConfig(listen=[endpoint(free_port())]))
+    cfg = msgspec.structs.replace(StationConfig(), max_devices=2)
+    st = Station(cfg, session, study_dir=tmp_path, out_dir=None, clock=Clock())
+    try:
+        for i in range(1, 6):
+            dev = f"exo{i}"
+            msg = protocol.STATUS.encode(samples.status(device_id=dev))
+            st.on_status(_Sample(keys.status(dev), _Payload(msg)))  # type: ignore[arg-type]
+        assert sorted(st.tracks) == ["exo1", "exo2"]
+        assert len(list(tmp_path.glob("*.journal"))) == 2
+        again = protocol.STATUS.encode(samples.status(device_id="exo1", seq=2))
+        st.on_status(_Sample(keys.status("exo1"), _Payload(again)))  # type: ignore[arg-type]
+        last = st.tracks["exo1"].last_status
+        assert last is not None
+        assert last.seq == 2
+        assert st.summary()["devices_refused"] == 3
+    finally:
+        st.close()
+        session.close()
