@@ -7,6 +7,7 @@ import contextlib
 import json
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -220,6 +221,12 @@ def endpoints_of(cfg: ZenohConfig) -> str:
     return ", ".join(listen + connect) or "default endpoints (scouting)"
 
 
+HEAD_TIMERS = 256
+"""Pending retries of :class:`CachedHeads` at most (one per publisher seen in the last second)."""
+HEAD_KEYS = 4096
+"""Data keys :class:`CachedHeads` remembers the last fetch of (forgotten all at once beyond)."""
+
+
 class CachedHeads:
     """The whole cache of every advanced publisher on ``key``, fetched when it is seen, into
     ``callback`` (one ``zenoh.Sample`` per cached sample, oldest first).
@@ -246,6 +253,8 @@ class CachedHeads:
         self._callback = callback
         self._retry_s = retry_s
         self._timers: list[threading.Timer] = []
+        self._fetched: dict[str, float] = {}
+        """Data key → when its head was last fetched (for at most one fetch per ``retry_s``)."""
         self._closed = False
         self._sub = session.liveliness().declare_subscriber(
             f"{key}/@adv/pub/**", self._on_token, history=True
@@ -255,7 +264,20 @@ class CachedHeads:
         if token.kind != zenoh.SampleKind.PUT or self._closed:
             return
         data_key = str(token.key_expr).split("/@adv/", 1)[0]
+        # Bounded whatever the tokens (a flapping or hostile peer): one fetch per data key per
+        # retry_s (the retry covers a second publisher seen meanwhile), finished timers let go,
+        # at most HEAD_TIMERS pending, at most HEAD_KEYS keys remembered.
+        now = time.monotonic()
+        last = self._fetched.get(data_key)
+        if last is not None and now - last < self._retry_s:
+            return
+        if len(self._fetched) >= HEAD_KEYS:
+            self._fetched.clear()
+        self._fetched[data_key] = now
         self._fetch(data_key)
+        self._timers = [t for t in self._timers if t.is_alive()]
+        if len(self._timers) >= HEAD_TIMERS:
+            return
         timer = threading.Timer(self._retry_s, self._fetch, (data_key,))
         timer.daemon = True
         self._timers.append(timer)

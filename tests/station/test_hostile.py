@@ -10,17 +10,19 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import msgspec
 import pytest
+import zenoh
 
 from ground_station.bench import samples
 from ground_station.station.core import LoopRate
 from ground_station.station.link import Station
 from shared import keys, protocol
 from shared.config import StationConfig, ZenohConfig
-from shared.transport import open_session
-from tests.helpers.system import endpoint, free_port
+from shared.transport import HEAD_TIMERS, CachedHeads, open_session
+from tests.helpers.system import endpoint, free_port, wait_for
 from tests.station.test_station import Clock, Walker, batch, tuning_core, walk
 
 
@@ -199,4 +201,35 @@ def test_invented_device_ids_beyond_max_devices_are_ignored_and_counted(tmp_path
         assert st.summary()["devices_refused"] == 3
     finally:
         st.close()
+        session.close()
+
+
+def test_flapping_publisher_tokens_keep_the_head_fetcher_bounded() -> None:
+    """Every publisher token seen once kept a timer for good and sent two cache queries: 20 000
+    tokens (a flapping or hostile peer) kept 20 000 timers. Now one fetch per data key per
+    retry period, finished timers let go, at most HEAD_TIMERS pending."""
+    session = open_session(ZenohConfig(listen=[endpoint(free_port())]))
+    heads = CachedHeads(session, keys.telemetry("exo1"), lambda s: None, retry_s=0.05)
+    gets: list[str] = []
+    heads._fetch = gets.append  # type: ignore[method-assign]
+    try:
+        for i in range(2000):
+            token = SimpleNamespace(
+                kind=zenoh.SampleKind.PUT, key_expr=f"negdamp/exo1/telemetry/@adv/pub/x{i}"
+            )
+            heads._on_token(token)  # type: ignore[arg-type]
+        assert gets == [keys.telemetry("exo1")]  # one data key: fetched once in the period
+        for i in range(HEAD_TIMERS + 50):  # as many data keys: a timer each, up to the cap
+            token = SimpleNamespace(
+                kind=zenoh.SampleKind.PUT, key_expr=f"negdamp/d{i}/telemetry/@adv/pub/x"
+            )
+            heads._on_token(token)  # type: ignore[arg-type]
+        assert len(heads._timers) <= HEAD_TIMERS
+        wait_for("the retries fired", lambda: not any(t.is_alive() for t in heads._timers), 10.0)
+        heads._on_token(  # type: ignore[arg-type]
+            SimpleNamespace(kind=zenoh.SampleKind.PUT, key_expr="negdamp/z/telemetry/@adv/pub/x")
+        )
+        assert len(heads._timers) == 1  # the fired ones let go
+    finally:
+        heads.undeclare()
         session.close()
