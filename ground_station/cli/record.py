@@ -56,8 +56,13 @@ def run(args: argparse.Namespace) -> int:
     cpu_pct = 100.0 * (time.process_time() - cpu0) / max(wall, 1e-9)
     q = rec.sink.quarantined
     quarantined = f" ({q.describe('quarantined')})" if q.total else ""
+    lost = (
+        f"; {rec.overflowed} messages received but not written (the queue was full)"
+        if rec.overflowed
+        else ""
+    )
     print(f"negdamp record: {rec.sink.messages} messages{quarantined} in {args.out}, "
-          f"{cpu_pct:.1f} % of a core" + (f"; {rec.error}" if rec.error else ""),
+          f"{cpu_pct:.1f} % of a core" + (f"; {rec.error}" if rec.error else "") + lost,
           file=sys.stderr)  # fmt: skip
     write_json(
         args.json,
@@ -67,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
             "quarantined": rec.sink.quarantined.by_key(),
             "duplicates": rec.duplicates,
             "dropped": rec.dropped,
+            "overflowed": rec.overflowed,
             "error": rec.error,
             "wall_s": wall,
             "cpu_pct": cpu_pct,

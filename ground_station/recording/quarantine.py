@@ -95,6 +95,12 @@ def decode(data: bytes) -> Quarantined:
     return _DEC.decode(data)
 
 
+MAX_TALLIED = 1000
+""":class:`Skipped` counts this many (key, reason) pairs one by one; the rest under
+:data:`OTHER_KEYS`."""
+OTHER_KEYS = "(other keys)"
+
+
 class Skipped:
     """What a reader skipped, counted by key and reason."""
 
@@ -102,6 +108,8 @@ class Skipped:
         self.counts: collections.Counter[tuple[str, str]] = collections.Counter()
 
     def add(self, key: str, reason: str) -> None:
+        if (key, reason) not in self.counts and len(self.counts) >= MAX_TALLIED:
+            key = OTHER_KEYS  # keys invented by a flood: counted together, not one by one
         self.counts[key, reason] += 1
 
     @property

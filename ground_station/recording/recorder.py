@@ -67,7 +67,8 @@ JOIN_HOLD_S = 1.5
 does not start at tick 0), for its cached head to arrive: the head is fetched when the device's
 publisher is seen and again 1 s later (:class:`~shared.transport.CachedHeads`)."""
 QUEUE_SAMPLES = 200_000
-"""Bound on what waits to be written (about a minute of everything); beyond it the oldest go."""
+"""Bound on what waits to be written (about a minute of everything); beyond it the oldest go,
+counted (``Recorder.overflowed``) and said at the end."""
 
 
 class Unchecked(enum.Enum):
@@ -321,15 +322,21 @@ class Recorder:
         self._stop = threading.Event()
         self.error: str | None = None
         self.dropped = 0
+        self.overflowed = 0
+        """Received but pushed out of the full queue before they were written (a flood beyond
+        what the disk keeps up with): not in the file."""
         self._thread = threading.Thread(target=self._run, name="negdamp-recorder", daemon=True)
         self._thread.start()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._queue.append((self.clock_ns(), sample))
+        q = self._queue
+        if len(q) >= QUEUE_SAMPLES:  # (a racy count at worst: Zenoh's threads, no lock)
+            self.overflowed += 1  # the append pushes the oldest out
+        q.append((self.clock_ns(), sample))
 
     def _on_plain(self, sample: zenoh.Sample) -> None:
         if not str(sample.key_expr).endswith(_RECOVERED):  # those come through the others
-            self._queue.append((self.clock_ns(), sample))
+            self._on_sample(sample)
 
     def _write(self, received_ns: int, sample: zenoh.Sample) -> None:
         if self.error is not None:

@@ -235,8 +235,15 @@ def _close(
         summary["recording"] = {
             "path": str(recorder.sink.path),
             "messages": recorder.sink.messages,
+            "overflowed": recorder.overflowed,
             "error": recorder.error,
         }
+        if recorder.overflowed:
+            print(
+                f"negdamp ground: recording {recorder.sink.path}: {recorder.overflowed} messages "
+                "received but not written (its queue was full)",
+                file=sys.stderr,
+            )
 
 
 def serve(cfg: StationConfig, opts: Options) -> Served:

@@ -87,22 +87,24 @@ def test_without_ground_truth_in_one_batch_no_truth_column_is_made(
     assert "terrain" not in out
 
 
-def test_a_ragged_batch_is_read_as_before(
+def test_a_ragged_batch_of_an_older_recording_is_skipped_and_counted(
     batches: list[protocol.TelemetryBatch], tmp_path: Path
 ) -> None:
-    bad = msgspec.structs.replace(batches[3], q_left=batches[3].q_left[:4])
-    bs = [*batches[:3], bad, *batches[4:50]]
-    builder = columns.Columnar()
-    for b in bs:
-        builder.add(b)
-    with pytest.raises(columns.RaggedError):
-        builder.finish()
+    """A batch whose columns differ in length no longer decodes (the station indexed past the
+    short column); one in the telemetry channel of a recording made before (as the recorder then
+    wrote it) is skipped and counted by the reader, where its columns were once misaligned."""
+    ragged = msgspec.to_builtins(batches[3])
+    ragged["q_left"] = ragged["q_left"][:4]
     path = tmp_path / "ragged.mcap"
-    _write(path, bs)
-    got = load(path)["exo1"].arrays  # the per-batch path: what it always made of them
-    expected = columns.columns(bs)
-    assert list(got) == list(expected)
-    assert all(np.array_equal(got[k], expected[k]) for k in expected)
+    sink = McapSink(path, {})
+    for i, b in enumerate(batches[:50]):
+        data = msgspec.json.encode(ragged) if i == 3 else protocol.TELEMETRY.encode(b)
+        sink.write(KEY, data, 1_000 + i, i, verdict=None)  # None: written to its own channel
+    sink.close()
+    skipped = Skipped()
+    got = load(path, skipped)["exo1"].arrays
+    assert skipped.by_key() == {KEY: {"schema": 1}}
+    _assert_same(got, columns.columns([*batches[:3], *batches[4:50]]))
 
 
 def test_records_read_without_the_library_equal_the_librarys(

@@ -17,6 +17,7 @@ import pytest
 import zenoh
 
 from ground_station.bench import samples
+from ground_station.recording.quarantine import MAX_TALLIED, OTHER_KEYS, Skipped
 from ground_station.station.core import LoopRate
 from ground_station.station.link import Station
 from shared import keys, protocol
@@ -233,3 +234,17 @@ def test_flapping_publisher_tokens_keep_the_head_fetcher_bounded() -> None:
     finally:
         heads.undeclare()
         session.close()
+
+
+def test_a_flood_of_invented_keys_is_tallied_in_bounded_memory() -> None:
+    """What the recorder quarantines (and every reader skips) is counted by key and reason; keys
+    invented by a flood beyond MAX_TALLIED are counted together, none lost from the total."""
+    tally = Skipped()
+    n = MAX_TALLIED + 500
+    for i in range(n):
+        tally.add(f"negdamp/x{i}/telemetry", "schema")
+    tally.add("negdamp/x0/telemetry", "schema")  # a key tallied already still counts as itself
+    assert len(tally.counts) == MAX_TALLIED + 1
+    assert tally.total == n + 1
+    assert tally.counts[OTHER_KEYS, "schema"] == 500
+    assert tally.counts["negdamp/x0/telemetry", "schema"] == 2
