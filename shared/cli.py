@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from typing import Protocol, cast
@@ -71,6 +72,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"negdamp {name}", description=desc)
     module.add_arguments(parser)
     ns = parser.parse_args(args[1:])
+    return _run(name, module, ns)
+
+
+def _run(name: str, module: Subcommand, ns: argparse.Namespace) -> int:
+    """The subcommand, its clean errors and exit codes."""
     try:
         return module.run(ns)
     except NegdampError as exc:
@@ -79,6 +85,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"negdamp {name}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader went away (`| head`): what is left goes nowhere, as a shell tool's would
+        # (https://docs.python.org/3/library/signal.html#note-on-sigpipe).
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -308,6 +308,21 @@ class TunerConfig(_Config, frozen=True):
     trials (docs/tuner.md, "A study in parts"). None: one file. ``paper`` and ``warm`` always
     keep one: their TPE reads the study's whole history."""
 
+    def __post_init__(self) -> None:
+        # What the tuner refuses on opening a study (ground_station.tuner.tuner), refused when
+        # the file (or the command line's --tuner) is read: a station would otherwise start,
+        # and then fail every device it meets.
+        if not 0.0 < self.beta_min < self.beta_max:
+            raise ValueError(
+                f"beta_min ({self.beta_min}) must be above 0 and below beta_max ({self.beta_max})"
+            )
+        fixed = self.strategy == TunerStrategy.FIXED
+        if fixed and not self.beta_min <= self.fixed_beta <= self.beta_max:
+            raise ValueError(
+                f"fixed_beta ({self.fixed_beta}) must be within [beta_min, beta_max] = "
+                f"[{self.beta_min}, {self.beta_max}] with strategy fixed"
+            )
+
 
 Endpoint = Annotated[str, msgspec.Meta(pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
 

@@ -51,6 +51,7 @@ from ground_station.station.windowing import STAGGER_S, Context, Feed, Window
 from ground_station.tuner.tuner import Tuner
 from shared import protocol
 from shared.config import ControllerConfig, StationConfig
+from shared.errors import NegdampError
 
 log = logging.getLogger("negdamp.ground")
 
@@ -378,12 +379,21 @@ class StationCore:
             log.warning("study %s repaired on resume: %s", tuner.study_name, tuner.repaired)
         return tuner
 
+    def _tuner_of(self, device_id: str) -> Tuner:
+        """The device's study, opened; one that cannot be (a corrupt journal, a study another
+        station holds, settings it refuses) ends the station with its reason, rather than fail
+        every message of the device and tune nothing."""
+        try:
+            return self._open_tuner(device_id)
+        except (ValueError, RuntimeError, OSError) as exc:
+            raise NegdampError(f"the study of device {device_id} cannot be opened: {exc}") from exc
+
     def track(self, device_id: str) -> DeviceTrack:
         """The device's track, made when it is first seen: the one place where observing and
         tuning part (a tuner, and the first trial's β, or neither)."""
         tr = self.tracks.get(device_id)
         if tr is None:
-            tuner = None if self.observe else self._open_tuner(device_id)
+            tuner = None if self.observe else self._tuner_of(device_id)
             tr = DeviceTrack(device_id=device_id, tuner=tuner)
             self.tracks[device_id] = tr
             if tr.commands:

@@ -42,6 +42,7 @@ from ground_station.station.windowing import Window
 from ground_station.viewer.live import LiveView
 from shared import keys, protocol
 from shared.config import StationConfig
+from shared.errors import NegdampError
 from shared.protocol import Reason, Rejected
 from shared.transport import CachedHeads, advanced_subscriber
 
@@ -361,9 +362,12 @@ class Station:
     def _handle(self, handler: Callable[..., None], *args: Any) -> None:
         """One message to its handler. A message that still makes one raise (a case no check
         foresaw) is dropped, counted (``errors`` in the summary) and logged with its traceback
-        (the first :data:`LOGGED_PER_REASON`): it costs the session nothing else."""
+        (the first :data:`LOGGED_PER_REASON`): it costs the session nothing else. A
+        :class:`NegdampError` is the station's, not the message's, and ends it."""
         try:
             handler(*args)
+        except NegdampError:
+            raise  # not this message's fault (a study that cannot be opened): the station's end
         except Exception:
             self.errors += 1
             if self.errors <= LOGGED_PER_REASON or not self.errors % LOG_EVERY:

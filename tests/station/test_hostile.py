@@ -21,7 +21,8 @@ from ground_station.recording.quarantine import MAX_TALLIED, OTHER_KEYS, Skipped
 from ground_station.station.core import LoopRate
 from ground_station.station.link import Station
 from shared import keys, protocol
-from shared.config import StationConfig, ZenohConfig
+from shared.config import StationConfig, TunerConfig, ZenohConfig
+from shared.errors import NegdampError
 from shared.transport import HEAD_TIMERS, CachedHeads, open_session
 from tests.helpers.system import endpoint, free_port, wait_for
 from tests.station.test_station import Clock, Walker, batch, tuning_core, walk
@@ -248,3 +249,34 @@ def test_a_flood_of_invented_keys_is_tallied_in_bounded_memory() -> None:
     assert tally.total == n + 1
     assert tally.counts[OTHER_KEYS, "schema"] == 500
     assert tally.counts["negdamp/x0/telemetry", "schema"] == 2
+
+
+def test_a_study_that_cannot_be_opened_ends_the_station_with_its_reason(tmp_path: Path) -> None:
+    """A corrupt journal used to fail every message of its device (each one trying to open it
+    again) while the station tuned nothing and exited 0. Now the station ends at once, its error
+    naming the device and the file (what `negdamp ground` prints, exit 2)."""
+    journal = tmp_path / "negdamp-exo9-default.journal"
+    journal.write_bytes(b'{"op_code": 0, "worker_id": "x"}\n\x00\xff garbage {{{\n')
+    session = open_session(ZenohConfig(listen=[endpoint(free_port())]))
+    st = Station(StationConfig(), session, study_dir=tmp_path, out_dir=None, clock=Clock())
+    try:
+        sample = _Sample(keys.telemetry("exo9"), _Payload(protocol.TELEMETRY.encode(batch(1))))
+        with pytest.raises(NegdampError, match=r"study of device exo9 cannot be opened.*journal"):
+            st._handle(st.on_telemetry, sample)
+        assert st.errors == 0
+    finally:
+        st.close()
+        session.close()
+
+
+def test_tuner_settings_a_study_would_refuse_are_refused_when_read() -> None:
+    """`config check` and `negdamp ground` once took them, and the station then failed on every
+    device it met."""
+    with pytest.raises(msgspec.ValidationError, match="beta_min"):
+        msgspec.convert({"beta_min": 2.4, "beta_max": 1.5}, TunerConfig)
+    with pytest.raises(msgspec.ValidationError, match="beta_min"):
+        msgspec.convert({"beta_min": 0.0}, TunerConfig)
+    with pytest.raises(msgspec.ValidationError, match="fixed_beta"):
+        msgspec.convert({"strategy": "fixed", "beta_max": 2.0}, TunerConfig)  # fixed_beta 2.3
+    # A fixed β outside the bounds matters only to the fixed strategy.
+    assert msgspec.convert({"beta_max": 2.0}, TunerConfig).fixed_beta == 2.3
