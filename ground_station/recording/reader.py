@@ -13,12 +13,13 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 import msgspec
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
+from zstandard import ZstdError
 
 from ground_station.recording import quarantine
 from ground_station.recording.columns import Columnar, RaggedError, columns
@@ -59,6 +60,12 @@ class DeviceRecording:
         return "terrain" in self.arrays
 
 
+CORRUPT: Final = (McapError, EOFError, struct.error, ZstdError)
+"""What reading a damaged MCAP file raises: cut short, or a record or compressed chunk that does
+not parse (flipped bytes). A finished file's is a clear error naming where; an unfinished
+(crashed) file ends there, with what came before kept."""
+
+
 def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Recorded]:
     """Every negdamp message, in file order; a truncated file yields what it holds, then stops.
     Quarantined messages are not yielded: counted in ``skipped`` by their key and reason."""
@@ -74,7 +81,7 @@ def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Record
         try:
             reader = make_reader(f)
             summary = reader.get_summary()
-        except (McapError, ValueError, EOFError, struct.error):
+        except (*CORRUPT, ValueError):
             # No summary to trust (struct.error: cut inside a fixed-size field, read raw).
             summary = None
         f.seek(0)
@@ -91,7 +98,7 @@ def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Record
                         f"{getattr(schema, 'name', None)!r}, not a negdamp message"
                     )
                 yield Recorded(channel.topic, msg.log_time, msg.publish_time, msg.data)
-        except (McapError, EOFError, struct.error) as exc:
+        except CORRUPT as exc:
             if summary is not None:
                 raise NegdampError(f"{path}: corrupt at byte {f.tell()}: {exc}") from None
             # A truncated file ends here; what came before is kept.

@@ -3,15 +3,14 @@ unfinished file is copied into a fresh, indexed MCAP file."""
 
 from __future__ import annotations
 
-import struct
 from pathlib import Path
 from typing import IO
 
-from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from ground_station.recording.reader import CORRUPT
 from ground_station.recording.recorder import CHUNK_BYTES
 from shared.errors import NegdampError
 
@@ -57,7 +56,7 @@ def _copy(fin: IO[bytes], w: Writer) -> tuple[int, str | None]:
                 n += 1
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, rec.metadata)
-    except (McapError, EOFError, ValueError, OSError, struct.error) as exc:
+    except (*CORRUPT, ValueError, OSError) as exc:
         # struct.error: the file ends inside a record's fixed-size field.
         return n, f"{type(exc).__name__}: {exc}".rstrip(": ")
     return n, None

@@ -18,6 +18,7 @@ from ground_station.recording.reader import batches_from_run, iter_messages, loa
 from ground_station.recording.recorder import McapSink
 from shared import protocol
 from shared.config import SubjectConfig, default_course
+from shared.errors import NegdampError
 
 KEY = "negdamp/exo1/telemetry"
 
@@ -120,3 +121,25 @@ def test_records_read_without_the_library_equal_the_librarys(
         ]
     assert ours == theirs
     assert len(ours) == len(batches)
+
+
+def test_flipped_bytes_in_a_compressed_chunk_are_a_corrupt_file_not_a_crash(
+    batches: list[protocol.TelemetryBatch], tmp_path: Path
+) -> None:
+    """A finished recording with damaged bytes inside a zstd chunk raised zstandard's own error
+    out of every reader (a traceback from analyze, replay and recover). Now reading names the
+    file and where it is corrupt; recover keeps what came before the damage."""
+    from ground_station.recording.recover import recover  # noqa: PLC0415
+
+    path = tmp_path / "r.mcap"
+    _write(path, batches)
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 3] = bytes(255 - b for b in data[middle : middle + 3])
+    path.write_bytes(bytes(data))
+    with pytest.raises(NegdampError, match=r"r\.mcap: corrupt at byte \d+"):
+        load(path)
+    n, stop = recover(path, tmp_path / "kept.mcap")
+    assert 0 < n < len(batches)
+    assert stop is not None
+    assert len(load(tmp_path / "kept.mcap")["exo1"].arrays["t_s"]) == 10 * n
