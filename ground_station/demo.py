@@ -86,6 +86,8 @@ def check_endpoint(endpoint: str) -> str:
     host, _, port = addr.rpartition(":")
     if proto != "tcp" or host not in {"127.0.0.1", "localhost"} or not port.isdigit():
         raise NegdampError(f"--endpoint must be tcp/127.0.0.1:PORT (loopback), got {endpoint!r}")
+    if not 0 < int(port) < 65536:
+        raise NegdampError(f"--endpoint {endpoint}: the port must be 1–65535")
     return endpoint
 
 

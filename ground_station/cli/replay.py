@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 import time
 import typing
@@ -22,6 +23,18 @@ from shared.transport import (
     warn_if_alone,
     zenoh_from_args,
 )
+
+_PREFIX = re.compile(r"[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*")
+
+
+def _prefix(text: str) -> str:
+    """A literal Zenoh key prefix: no wildcard (``**/…`` would overlap the live keys) and no
+    empty chunk, which Zenoh refuses."""
+    if not _PREFIX.fullmatch(text):
+        raise argparse.ArgumentTypeError(
+            f"must be key chunks of letters, digits, _ . - joined by /, got {text!r}"
+        )
+    return text
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,7 +55,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         help="1 = real time, 0 = at once (default 1; for --rerun save, at once)",
     )
-    parser.add_argument("--prefix", help="republish under PREFIX/negdamp/… instead")
+    parser.add_argument(
+        "--prefix",
+        type=_prefix,
+        help="republish under PREFIX/negdamp/… instead (key chunks: letters, digits, _ . -)",
+    )
     parser.add_argument("--start", type=float, help="seconds into the recording")
     parser.add_argument("--end", type=float, help="seconds into the recording")
     parser.add_argument("--config", metavar="FILE.toml", help="controller settings to re-run with")

@@ -208,6 +208,8 @@ def options_from_args(args: Any, headless: Options) -> Options:
     if mode is Mode.SAVE:
         if len(words) != 2 or not words[1].endswith(".rrd"):
             raise NegdampError("--rerun save needs one file name ending in .rrd")
+        if Path(words[1]).is_dir():
+            raise NegdampError(f"--rerun save {words[1]}: is a directory, not a file name")
         return Options(mode, path=Path(words[1]), **common)
     if len(words) != 1:
         raise NegdampError(f"--rerun {mode}: takes no further argument, got {words[1:]}")
@@ -345,50 +347,74 @@ class LiveView:
         self._thread.start()
 
     def _open_sink(self, on_url: Callable[[str], None] | None) -> None:
-        o, rr = self.opts, self.rr
+        o = self.opts
         if o.mode is Mode.SAVE:
-            assert o.path is not None
-            try:
-                o.path.parent.mkdir(parents=True, exist_ok=True)
-                o.path.touch()
-            except OSError as exc:
-                raise NegdampError(f"cannot write {o.path}: {exc.strerror}") from None
-            # Saving to FILE.rrd replaces that session whole: the parts an earlier, longer
-            # session left there (FILE-002.rrd, FILE-003.rrd, … while they follow on) would
-            # otherwise read as this one's. Other files are not touched.
-            for stale in parts(o.path)[1:]:
-                with contextlib.suppress(OSError):
-                    stale.unlink()
-            self.rec.save(o.path)
-            self.stats.files.append(str(o.path))
+            self._open_save()
         elif o.mode is Mode.SPAWN:
-            # The viewer of the pinned rerun-sdk sits beside this interpreter (the venv's bin),
-            # which need not be on PATH.
-            here = str(Path(sys.executable).parent)
-            if here not in os.environ.get("PATH", "").split(os.pathsep):
-                os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
-            try:
-                self.rec.spawn(port=o.grpc_port, memory_limit=o.memory_limit)
-            except Exception as exc:  # the viewer binary's own failure, as text
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                raise NegdampError(f"cannot spawn the Rerun viewer: {first}") from None
-            if _port_free(o.grpc_port):  # nobody listens: the viewer exited (no display, no GPU)
-                raise NegdampError(
-                    "the Rerun viewer did not start (it needs a display): use --rerun serve "
-                    "or --rerun save FILE.rrd"
-                )
+            self._open_spawn()
         elif o.mode is Mode.SERVE:
-            for port, what in ((o.grpc_port, "--rerun-port"), (o.web_port, "--rerun-web-port")):
-                if not _port_free(port):
-                    raise NegdampError(f"{what} {port} is in use: choose another port")
+            self._open_serve(on_url)
+
+    def _open_save(self) -> None:
+        o = self.opts
+        assert o.path is not None
+        try:
+            o.path.parent.mkdir(parents=True, exist_ok=True)
+            o.path.touch()
+        except OSError as exc:
+            raise NegdampError(f"cannot write {o.path}: {exc.strerror}") from None
+        # Saving to FILE.rrd replaces that session whole: the parts an earlier, longer
+        # session left there (FILE-002.rrd, FILE-003.rrd, … while they follow on) would
+        # otherwise read as this one's. Other files are not touched.
+        for stale in parts(o.path)[1:]:
+            with contextlib.suppress(OSError):
+                stale.unlink()
+        try:
+            self.rec.save(o.path)
+        except RuntimeError as exc:
+            raise NegdampError(f"--rerun save {o.path}: {exc}") from None
+        self.stats.files.append(str(o.path))
+
+    def _open_spawn(self) -> None:
+        o = self.opts
+        # The viewer of the pinned rerun-sdk sits beside this interpreter (the venv's bin),
+        # which need not be on PATH.
+        here = str(Path(sys.executable).parent)
+        if here not in os.environ.get("PATH", "").split(os.pathsep):
+            os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
+        try:
+            self.rec.spawn(port=o.grpc_port, memory_limit=o.memory_limit)
+        except Exception as exc:  # the viewer binary's own failure, as text
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise NegdampError(f"cannot spawn the Rerun viewer: {first}") from None
+        if _port_free(o.grpc_port):  # nobody listens: the viewer exited (no display, no GPU)
+            raise NegdampError(
+                "the Rerun viewer did not start (it needs a display): use --rerun serve "
+                "or --rerun save FILE.rrd"
+            )
+
+    def _open_serve(self, on_url: Callable[[str], None] | None) -> None:
+        o, rr = self.opts, self.rr
+        for port, what in ((o.grpc_port, "--rerun-port"), (o.web_port, "--rerun-web-port")):
+            if not _port_free(port):
+                raise NegdampError(f"{what} {port} is in use: choose another port")
+        try:
             grpc = self.rec.serve_grpc(grpc_port=o.grpc_port, server_memory_limit=o.memory_limit)
-            try:
-                rr.serve_web_viewer(web_port=o.web_port, open_browser=False, connect_to=grpc)
-            except RuntimeError as exc:
-                raise NegdampError(f"cannot serve the Rerun web viewer: {exc}") from None
-            self.url = web_url(o, grpc)
-            if on_url is not None:
-                on_url(self.url)
+        except RuntimeError as exc:
+            hint = (
+                f" (--rerun-memory {o.memory_limit!r}: give bytes with a unit, e.g. 1GiB or "
+                "500MB, or a share of the RAM, e.g. 25%)"
+                if "memory" in str(exc).lower()
+                else ""
+            )
+            raise NegdampError(f"cannot serve the Rerun stream: {exc}{hint}") from None
+        try:
+            rr.serve_web_viewer(web_port=o.web_port, open_browser=False, connect_to=grpc)
+        except RuntimeError as exc:
+            raise NegdampError(f"cannot serve the Rerun web viewer: {exc}") from None
+        self.url = web_url(o, grpc)
+        if on_url is not None:
+            on_url(self.url)
 
     # --- the station's side: enqueue and go on ----------------------------------------------
 

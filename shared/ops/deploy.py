@@ -189,7 +189,15 @@ def _users(path: Path, names: list[str]) -> dict[str, str]:
     it), new names get a random password."""
     users: dict[str, str] = {}
     if path.exists():
-        for i, line in enumerate(path.read_text().splitlines(), start=1):
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise NegdampError(f"--users {path}: {exc.strerror}") from None
+        except UnicodeDecodeError as exc:
+            raise NegdampError(
+                f"--users {path}: not a text file of user:password lines (byte {exc.start})"
+            ) from None
+        for i, line in enumerate(text.splitlines(), start=1):
             if line.strip():
                 name, sep, pw = line.partition(":")
                 if not sep or not pw:
@@ -314,7 +322,10 @@ def _check(args: argparse.Namespace) -> str:
     """Refuse bad ids, a router endpoint that is not TLS and missing certificates; the port."""
     for kind, ids in (("station", args.station), ("device", args.device)):
         for i in ids:
-            check_id(kind, i)
+            try:
+                check_id(kind, i)
+            except ValueError as exc:
+                raise NegdampError(f"--{kind}: {exc}") from None
             if i in ("router", "ca"):
                 raise NegdampError(f"{kind} id {i!r} is reserved (a certificate file name)")
     if set(args.station) & set(args.device):

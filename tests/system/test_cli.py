@@ -369,3 +369,29 @@ def _telemetry(path: Path) -> list[bytes]:
     from ground_station.recording.reader import iter_messages  # noqa: PLC0415
 
     return [m.data for m in iter_messages(path)]
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["replay", "r.mcap", "--to", "zenoh", "--prefix", ""], "argument --prefix"),
+        (["replay", "r.mcap", "--to", "zenoh", "--prefix", "a//b"], "argument --prefix"),
+        (["replay", "r.mcap", "--to", "zenoh", "--prefix", "**"], "argument --prefix"),
+        (["demo", "--endpoint", "tcp/127.0.0.1:99999"], "the port must be 1–65535"),
+        (["ground", "--rerun", "save", "{dir}.rrd", "--duration", "1"], "is a directory"),
+        (
+            ["deploy", "--out", "d", "--certs", "c", "--router", "tls/h:7447",
+             "--station", "a/b", "--device", "exo1"],
+            "--station: station 'a/b' is not a valid id",
+        ),
+    ],
+)  # fmt: skip
+def test_what_once_ended_in_a_traceback_is_a_clean_error(
+    tmp_path: Path, args: list[str], needle: str
+) -> None:
+    """Found trying the commands as a new user would (2026-12-25): each of these ended in a
+    traceback (zenoh's key-expression error, an OverflowError from bind, Rerun's RuntimeError,
+    a ValueError from the id check)."""
+    (tmp_path / "dir.rrd").mkdir()
+    args = [a.replace("{dir}", str(tmp_path / "dir")) for a in args]
+    _assert_clean_error(negdamp(*args, cwd=tmp_path), needle)
