@@ -435,6 +435,14 @@ class DeviceConfig(_Config, frozen=True):
     can_servo: CanServoConfig = msgspec.field(default_factory=CanServoConfig)
     """Used by ``--backend can-servo`` (docs/can-servo.md)."""
 
+    def __post_init__(self) -> None:
+        c = self.controller
+        if not c.beta_min <= self.beta_initial <= c.beta_max:
+            raise ValueError(
+                f"beta_initial ({self.beta_initial}) is outside the controller's [beta_min, "
+                f"beta_max] = [{c.beta_min}, {c.beta_max}] (it would be clipped at run time)"
+            )
+
 
 class StationConfig(_Config, frozen=True):
     """The ground station process."""

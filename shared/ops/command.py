@@ -119,6 +119,11 @@ def run(args: argparse.Namespace) -> int:
         raise NegdampError(str(exc)) from None
     if args.mode is None and args.beta is None:
         raise NegdampError("nothing to send: give a mode (stop, transparent, …) or --beta B")
+    if args.beta is not None and args.mode not in (None, "adaptive"):
+        raise NegdampError(
+            f"--beta is a β for adaptive mode: a device in {args.mode} mode does not apply it "
+            "(fixed mode runs its configured fixed β); give `adaptive --beta B`, or --beta alone"
+        )
     zcfg = zenoh_from_args(ZenohConfig(), args)
     try:
         station = _station_id(args, zcfg)

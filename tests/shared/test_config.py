@@ -14,6 +14,7 @@ from shared.config import (
     TERRAIN_TAGS,
     ControllerConfig,
     CourseConfig,
+    DeviceConfig,
     MotorConfig,
     Segment,
     SimConfig,
@@ -306,3 +307,10 @@ def test_zenoh_shared_memory_is_off_unless_asked(tmp_path: Path) -> None:
         assert zenoh_config(cfg).get_json("transport/shared_memory/enabled") == "false"
     asked = ZenohConfig(shared_memory=True)
     assert zenoh_config(asked).get_json("transport/shared_memory/enabled") == "true"
+
+
+def test_a_device_s_initial_beta_outside_its_controller_s_bounds_is_refused() -> None:
+    with pytest.raises(msgspec.ValidationError, match="beta_initial"):
+        msgspec.convert({"beta_initial": 5.0}, DeviceConfig)
+    ok = msgspec.convert({"beta_initial": 1.2, "controller": {"beta_min": 1.1}}, DeviceConfig)
+    assert ok.beta_initial == 1.2

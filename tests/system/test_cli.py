@@ -378,6 +378,7 @@ def _telemetry(path: Path) -> list[bytes]:
         (["replay", "r.mcap", "--to", "zenoh", "--prefix", "a//b"], "argument --prefix"),
         (["replay", "r.mcap", "--to", "zenoh", "--prefix", "**"], "argument --prefix"),
         (["demo", "--endpoint", "tcp/127.0.0.1:99999"], "the port must be 1–65535"),
+        (["command", "exo1", "fixed", "--beta", "1.5"], "--beta is a β for adaptive mode"),
         (["ground", "--rerun", "save", "{dir}.rrd", "--duration", "1"], "is a directory"),
         (
             ["deploy", "--out", "d", "--certs", "c", "--router", "tls/h:7447",
