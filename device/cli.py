@@ -30,10 +30,13 @@ from shared.config import (
 from shared.errors import NegdampError
 from shared.shutdown import stop_on_signals
 from shared.transport import (
+    PeerWatch,
     add_zenoh_arguments,
     checked_identity,
     config_identity,
+    endpoints_of,
     open_session,
+    warn_if_alone,
     zenoh_from_args,
 )
 
@@ -151,9 +154,13 @@ class Fleet:
     timer: LoopTimer
     publisher: Publisher | None = None
     """A fleet's links' shared publisher thread (None: one device, whose link has its own)."""
+    alone: PeerWatch | None = None
+    """Says on stderr if no station or router is reachable after the command timeout."""
 
     def close(self) -> None:
         """Close the links (flushing what they hold), then the session."""
+        if self.alone is not None:
+            self.alone.cancel()
         for link in self.links:
             link.close()
         if self.publisher is not None:
@@ -216,7 +223,16 @@ def build(cfg: DeviceConfig, backends: list[Backend]) -> Fleet:
     # The first device's control law is run (and discarded) in the spin before each deadline,
     # so the tick starts with it in cache: ~20 % less work per tick (docs/benchmarks.md).
     timer = LoopTimer(1.0 / cfg.controller.loop_hz, clock=clock, before_spin=cores[0].warm)
-    return Fleet(cfg, ids, backends, session, links, cores, clock, timer, shared)
+    # Alone on the network a device runs as it should (its watchdog falls back), and says
+    # nothing otherwise: pointed at the wrong endpoint it would run its whole session untuned.
+    alone = warn_if_alone(
+        session,
+        f"negdamp device {cfg.device_id}",
+        endpoints_of(cfg.zenoh),
+        after_s=cfg.command_timeout_s,
+        hint="is the ground station or router running there?",
+    )
+    return Fleet(cfg, ids, backends, session, links, cores, clock, timer, shared, alone)
 
 
 def _warn(message: str) -> None:

@@ -180,35 +180,68 @@ NO_PEER_AFTER_S = 3.0
 connects within ~0.5 s here, and the warning must come within 5 s (issue #17)."""
 
 
+class PeerWatch:
+    """Warns on stderr, ``after_s`` after it starts, if ``session`` still has no peer and no
+    router (``session.info``): pointed at an endpoint where nothing runs, ``record`` records
+    nothing and ``replay --to zenoh`` sends to no one, and both would say nothing (issue #17).
+    :meth:`finish` at the end of a shorter run says it then; :meth:`cancel` says nothing more."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        what: str,
+        where: str = "",
+        after_s: float = NO_PEER_AFTER_S,
+        warn: Callable[[str], None] | None = None,
+        hint: str = "is the device running there?",
+    ) -> None:
+        self._session, self._what, self._where = session, what, where
+        self._after_s, self._warn, self._hint = after_s, warn or _stderr, hint
+        self._t0 = time.monotonic()
+        self._timer = threading.Timer(after_s, self._check)
+        self._timer.daemon = True
+        self._timer.name = "negdamp-peer-check"
+        self._timer.start()
+
+    def _alone(self) -> bool:
+        try:
+            info = self._session.info
+            return not list(info.peers_zid()) and not list(info.routers_zid())
+        except zenoh.ZError:  # the session closed meanwhile
+            return False
+
+    def _check(self, during: str | None = None) -> None:
+        if self._alone():
+            at = f" on {self._where}" if self._where else ""
+            when = during or f"after {self._after_s:g} s"
+            self._warn(
+                f"{self._what}: warning: no Zenoh peer or router reachable{at} {when}: "
+                f"nothing is received or delivered until one is ({self._hint})"
+            )
+
+    def cancel(self) -> None:
+        self._timer.cancel()
+
+    def finish(self) -> None:
+        """The run ends (before the session closes): one that ended before the check, alone,
+        is said to have been (a 2 s record or an unpaced replay to no one)."""
+        if self._timer.finished.is_set():  # the check ran (or was cancelled)
+            return
+        self._timer.cancel()
+        self._check(f"during its {time.monotonic() - self._t0:.1f} s")
+
+
 def warn_if_alone(
     session: zenoh.Session,
     what: str,
     where: str = "",
     after_s: float = NO_PEER_AFTER_S,
     warn: Callable[[str], None] | None = None,
-) -> threading.Timer:
-    """Warn on stderr, ``after_s`` after now, if ``session`` still has no peer and no router
-    (``session.info``): pointed at an endpoint where nothing runs, ``record`` records nothing and
-    ``replay --to zenoh`` sends to no one, and both would say nothing (issue #17). ``what`` names
-    the command, ``where`` its endpoints. Returns the (daemon) timer: cancel it on close."""
-
-    def check() -> None:
-        try:
-            alone = not list(session.info.peers_zid()) and not list(session.info.routers_zid())
-        except zenoh.ZError:  # the session closed meanwhile
-            return
-        if alone:
-            at = f" on {where}" if where else ""
-            (warn or _stderr)(
-                f"{what}: warning: no Zenoh peer or router reachable{at} after {after_s:g} s: "
-                "nothing is received or delivered until one is (is the device running there?)"
-            )
-
-    timer = threading.Timer(after_s, check)
-    timer.daemon = True
-    timer.name = "negdamp-peer-check"
-    timer.start()
-    return timer
+    hint: str = "is the device running there?",
+) -> PeerWatch:
+    """A :class:`PeerWatch` of ``session``: ``what`` names the command, ``where`` its endpoints,
+    ``hint`` what is missing. Cancel it, or :meth:`~PeerWatch.finish` it, on close."""
+    return PeerWatch(session, what, where, after_s, warn, hint)
 
 
 def _stderr(line: str) -> None:

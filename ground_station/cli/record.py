@@ -45,11 +45,16 @@ def run(args: argparse.Namespace) -> int:
         session.close()
         raise
     print(f"negdamp record: recording negdamp/** to {args.out}", file=sys.stderr, flush=True)
-    alone = warn_if_alone(session, "negdamp record", endpoints_of(zcfg))
+    alone = warn_if_alone(
+        session,
+        "negdamp record",
+        endpoints_of(zcfg),
+        hint="is a device, station or router running there?",
+    )
     try:
         stop.wait(args.duration)
     finally:
-        alone.cancel()
+        alone.finish()
         rec.close()
         session.close()
     wall = time.monotonic() - t0

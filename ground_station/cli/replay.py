@@ -173,13 +173,18 @@ def run(args: argparse.Namespace) -> int:
     zcfg = zenoh_from_args(ZenohConfig(), args)
     session = open_session(zcfg)
     skipped = Skipped()
-    alone = warn_if_alone(session, "negdamp replay", endpoints_of(zcfg))
+    alone = warn_if_alone(
+        session,
+        "negdamp replay",
+        endpoints_of(zcfg),
+        hint="is a station, recorder or router listening there?",
+    )
     try:
         t0 = time.monotonic()
         n = to_zenoh(path, session, speed=args.speed, prefix=args.prefix, start_s=args.start,
                      end_s=args.end, skipped=skipped, progress=_progress("sent"))  # fmt: skip
     finally:
-        alone.cancel()
+        alone.finish()
         session.close()
         if qos is not None:
             qos.close()

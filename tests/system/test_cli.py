@@ -333,6 +333,14 @@ def test_record_and_replay_to_zenoh_warn_when_no_peer_is_there(
     assert len(progress) >= 2, proc.stderr  # one line every 2 s of a 5 s replay
     assert progress[0].startswith("negdamp replay: ")
     assert progress[0].endswith(f"of {len(list(_telemetry(short_recording)))} messages sent")
+    # Shorter than the check: said at the end (an unpaced replay to no one once said only how
+    # many messages it had "republished").
+    port = free_port()
+    proc = negdamp("replay", str(short_recording), "--to", "zenoh", "--speed", "0", "--listen",
+                   f"tcp/127.0.0.1:{port}", timeout=60)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert f"negdamp replay: warning: {alone}{port} during its " in proc.stderr
+    assert "is a station, recorder or router listening there?" in proc.stderr
 
 
 def test_ground_warns_when_no_peer_is_there(tmp_path: Path) -> None:
