@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import io
 import os
 import sys
 from collections.abc import Sequence
@@ -75,8 +76,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     return _run(name, module, ns)
 
 
+def _stdout_for_python_only() -> None:
+    """Give Python's ``sys.stdout`` a descriptor of its own and point descriptor 1 at stderr.
+
+    Zenoh's log (``--log-level``) is written by its Rust side to descriptor 1, which would mix
+    it into what a command prints as its result (``negdamp command``'s confirmation, ``config
+    show``'s TOML); the project's promise is that logs go to stderr. What Python prints still
+    goes to the real stdout, buffered as before; a child process that inherits descriptor 1
+    writes to stderr (every child the commands start has its output redirected anyway)."""
+    out = sys.stdout
+    try:
+        fd = out.fileno()
+    except (AttributeError, OSError, ValueError):  # not a real file (embedded, captured)
+        return
+    if fd != 1:
+        return
+    out.flush()
+    raw = io.FileIO(os.dup(1), "w")
+    unbuffered = isinstance(getattr(out, "buffer", None), io.FileIO)  # python -u
+    buffered = raw if unbuffered else io.BufferedWriter(raw)
+    sys.stdout = io.TextIOWrapper(
+        buffered,
+        encoding=out.encoding,
+        errors=out.errors,
+        line_buffering=bool(out.line_buffering),
+        write_through=bool(getattr(out, "write_through", False)),
+    )
+    os.dup2(2, 1)
+
+
 def _run(name: str, module: Subcommand, ns: argparse.Namespace) -> int:
     """The subcommand, its clean errors and exit codes."""
+    _stdout_for_python_only()
     try:
         return module.run(ns)
     except NegdampError as exc:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import sys
 import threading
 import time
@@ -100,6 +101,8 @@ def init_logging(level: str) -> None:
     connection."""
     if level in ("warn", "info"):
         level = ",".join([level, *(f"{target}=debug" for target in CONNECTION_LOGS)])
+    if not sys.stderr.isatty():  # a log file or a pipe: no colour codes (the Rust side's default)
+        os.environ.setdefault("NO_COLOR", "1")
     zenoh.init_log_from_env_or(level)
 
 

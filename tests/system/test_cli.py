@@ -404,3 +404,16 @@ def test_what_once_ended_in_a_traceback_is_a_clean_error(
     (tmp_path / "dir.rrd").mkdir()
     args = [a.replace("{dir}", str(tmp_path / "dir")) for a in args]
     _assert_clean_error(negdamp(*args, cwd=tmp_path), needle)
+
+
+def test_zenoh_s_own_log_goes_to_stderr_without_colour_codes(tmp_path: Path) -> None:
+    """Zenoh's Rust side writes its log to descriptor 1: it was mixed, in colour, into what a
+    command prints as its result (``negdamp command``'s confirmation). Now it goes to stderr, as
+    ``--log-level`` says, plain in a file or pipe."""
+    port = free_port()
+    proc = negdamp("record", "--connect", f"tcp/127.0.0.1:{port}", "-o", str(tmp_path / "r.mcap"),
+                   "--duration", "1", timeout=60)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""
+    assert "WARN" in proc.stderr  # the scouting warning of a session that found no one
+    assert "\x1b[" not in proc.stderr
