@@ -79,7 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=types.number(gt=0.0, unit="s"),
         help="seconds to run (default: until stopped)",
     )
-    parser.add_argument("--summary", metavar="PATH", help="write a summary JSON at exit")
+    parser.add_argument(
+        "--summary", type=types.output_file, metavar="PATH", help="write a summary JSON at exit"
+    )
     parser.add_argument(
         "--mlock",
         action="store_true",

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from collections.abc import Callable
+from pathlib import Path
 
 
 def _parse(kind: type[float] | type[int], text: str) -> float:
@@ -74,3 +76,16 @@ seed = integer(ge=0, le=2**31 - 1)
 """A random seed (NumPy's generators take non-negative integers)."""
 jobs = integer(ge=1, le=256)
 """Parallel processes."""
+
+
+def output_file(text: str) -> str:
+    """A file a command will write at its end (``--json``, ``--summary``): refused now if it
+    cannot be, rather than after the run (a directory, or a folder that exists but cannot be
+    written). A folder not there yet is fine: it is created then."""
+    path = Path(text)
+    if not text or path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory, not a file to write")
+    folder = next((p for p in path.absolute().parents if p.exists()), None)
+    if folder is not None and (not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK)):
+        raise argparse.ArgumentTypeError(f"cannot write {text}: {folder} is not a writable folder")
+    return text

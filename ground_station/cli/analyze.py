@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from shared import argtypes as types
 from shared.config import DEFAULT_SUBJECT
 from shared.errors import NegdampError
 
@@ -25,7 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"body mass (kg), default {DEFAULT_SUBJECT.mass_kg:g} (the paper's mean subject)",
     )
     parser.add_argument("--out", help="report folder (default runs/analysis-<timestamp>)")
-    parser.add_argument("--json", metavar="PATH", help="also write the numbers as JSON")
+    parser.add_argument(
+        "--json", type=types.output_file, metavar="PATH", help="also write the numbers as JSON"
+    )
     parser.add_argument(
         "--calorimetry",
         nargs=2,

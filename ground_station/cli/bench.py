@@ -59,7 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--repeats", type=types.integer(ge=1), default=5, help="repetitions (median; default 5)"
     )
-    parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    parser.add_argument(
+        "--json", type=types.output_file, metavar="PATH", help="also write the results as JSON"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,6 +11,7 @@ from typing import Any
 
 import msgspec
 
+from shared import argtypes as types
 from shared.config import (
     DEFAULT_SUBJECT,
     ControllerConfig,
@@ -50,7 +51,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         description=f"Kinds — {_kinds_help()}.",
     )
     p.add_argument("kind", nargs="?", choices=list(KINDS))
-    p.add_argument("--json", metavar="PATH", help="also write them as JSON ({kind: values})")
+    p.add_argument(
+        "--json",
+        type=types.output_file,
+        metavar="PATH",
+        help="also write them as JSON ({kind: values})",
+    )
     p = sub.add_parser(
         "check",
         help="validate a TOML file of a kind; names the bad field",
@@ -58,7 +64,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("kind", choices=list(KINDS))
     p.add_argument("file")
-    p.add_argument("--json", metavar="PATH", help="write the validated values as JSON")
+    p.add_argument(
+        "--json", type=types.output_file, metavar="PATH", help="write the validated values as JSON"
+    )
 
 
 def _default(kind: str) -> msgspec.Struct:

@@ -90,7 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"skip the {TRUTH_LABEL}: a fixed-β sweep of the subject before the run (~10 s)",
     )
     parser.add_argument("--quiet", action="store_true", help="no live status line")
-    parser.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
+    parser.add_argument(
+        "--json", type=types.output_file, metavar="PATH", help="also write the summary as JSON"
+    )
     live.add_arguments(parser, headless_default="save OUT/session.rrd")
 
 

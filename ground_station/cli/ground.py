@@ -38,8 +38,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=types.number(gt=0.0, unit="s"),
         help="seconds to run (default: until stopped)",
     )
-    parser.add_argument("--summary", metavar="PATH", help="write the summary JSON here at exit")
-    parser.add_argument("--json", metavar="PATH", help="same as --summary")
+    parser.add_argument(
+        "--summary",
+        type=types.output_file,
+        metavar="PATH",
+        help="write the summary JSON here at exit",
+    )
+    parser.add_argument("--json", type=types.output_file, metavar="PATH", help="same as --summary")
     parser.add_argument("--quiet", action="store_true", help="no console status line")
     parser.add_argument(
         "--status-every",
@@ -85,6 +90,10 @@ def options(args: argparse.Namespace) -> process.Options:
     """The station process's options from the command line (the study folder is created).
     The options are checked before the station's modules load (Optuna, SciPy: ~2 s on the
     2-vCPU lab machine) and before anything is created, so a bad one is named at once."""
+    if args.summary and args.json and args.summary != args.json:
+        raise NegdampError("--summary and --json are the same option: give one path")
+    if args.record and args.no_record:
+        raise NegdampError(f"--record {args.record} and --no-record: choose one")
     out = Path(args.out) if args.out else None
     headless = (
         live.Options(live.Mode.SAVE, path=out / "session.rrd")

@@ -26,7 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=types.number(gt=0.0, unit="s"),
         help="seconds (default: until stopped)",
     )
-    parser.add_argument("--json", metavar="PATH", help="write messages, errors and CPU as JSON")
+    parser.add_argument(
+        "--json",
+        type=types.output_file,
+        metavar="PATH",
+        help="write messages, errors and CPU as JSON",
+    )
     add_zenoh_arguments(parser)
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from device.rt import CpuLatencyRequest, set_realtime
 from ground_station.recording.quarantine import Skipped
 from ground_station.viewer import live
+from shared import argtypes as types
 from shared.config import DEFAULT_SUBJECT, ControllerConfig, SubjectConfig, ZenohConfig, load_toml
 from shared.errors import NegdampError
 from shared.transport import (
@@ -70,7 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_SUBJECT.mass_kg,
         help="body mass for N·m/kg (kg; default the paper's mean subject)",
     )
-    parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    parser.add_argument(
+        "--json", type=types.output_file, metavar="PATH", help="write the results as JSON"
+    )
     live.add_arguments(parser, headless_default="save FILE.rrd beside the recording")
     add_zenoh_arguments(parser)
 

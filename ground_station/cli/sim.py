@@ -68,7 +68,12 @@ def _command(sub: Any, name: str, help_text: str) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = sub.add_parser(name, help=help_text)
     p.add_argument("--seed", type=types.seed, default=0, help="random seed (default 0)")
     p.add_argument("--out", help="output folder (default runs/<kind>-<timestamp>)")
-    p.add_argument("--json", metavar="PATH", help="also write the printed numbers as JSON")
+    p.add_argument(
+        "--json",
+        type=types.output_file,
+        metavar="PATH",
+        help="also write the printed numbers as JSON",
+    )
     return p
 
 

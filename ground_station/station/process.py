@@ -157,14 +157,16 @@ def _print_url(url: str, view: live.Options) -> None:
     print(f"negdamp ground: Rerun web viewer at {url}", file=sys.stderr, flush=True)
 
 
-def _banner(cfg: StationConfig) -> str:
+def _banner(cfg: StationConfig, observe: bool = False) -> str:
     where = ", ".join(cfg.zenoh.listen + cfg.zenoh.connect) or (
         f"the endpoints of {cfg.zenoh.config_file}" if cfg.zenoh.config_file else "defaults"
     )
-    return (
-        f"negdamp ground {cfg.station_id}: tuning {cfg.devices!r} for user {cfg.user_id}, "
-        f"zenoh {cfg.zenoh.mode_name} on {where}"
+    doing = (
+        f"observing {cfg.devices!r} (commanding nothing)"
+        if observe
+        else f"tuning {cfg.devices!r} for user {cfg.user_id}"
     )
+    return f"negdamp ground {cfg.station_id}: {doing}, zenoh {cfg.zenoh.mode_name} on {where}"
 
 
 def _open_viewer(
@@ -268,7 +270,7 @@ def serve(cfg: StationConfig, opts: Options) -> Served:
         # The MCAP recording is the record; kept in memory too, an hour would be ~0.5 GB.
         keep_telemetry=recorder is None,
     )
-    print(_banner(cfg), file=sys.stderr, flush=True)
+    print(_banner(cfg, opts.observe), file=sys.stderr, flush=True)
     wall, cpu = float("nan"), float("nan")
     try:
         wall, cpu = _poll(station, opts, stop)

@@ -388,6 +388,10 @@ def _telemetry(path: Path) -> list[bytes]:
         (["demo", "--endpoint", "tcp/127.0.0.1:99999"], "the port must be 1–65535"),
         (["command", "exo1", "fixed", "--beta", "1.5"], "--beta is a β for adaptive mode"),
         (["ground", "--rerun", "save", "{dir}.rrd", "--duration", "1"], "is a directory"),
+        # … or that it did what it could not: checked before the run, not after it.
+        (["sim", "treadmill", "--json", "{dir}.rrd"], "is a directory, not a file to write"),
+        (["ground", "--summary", "a.json", "--json", "b.json"], "the same option"),
+        (["ground", "--record", "x.mcap", "--no-record"], "choose one"),
         (
             ["deploy", "--out", "d", "--certs", "c", "--router", "tls/h:7447",
              "--station", "a/b", "--device", "exo1"],
