@@ -86,6 +86,13 @@ def read(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def trial(path: Path, rest_s: tuple[float, float], last_s: float, mass_kg: float) -> Trial:
     t, vo2, vco2 = read(path)
+    walking_from = float(t[-1]) - last_s
+    if walking_from > float(t[0]) and not rest_s[1] <= walking_from:  # (too short: below)
+        raise NegdampError(
+            f"{path}: the rest interval {rest_s[0]:g}–{rest_s[1]:g} s runs into the last "
+            f"{last_s:g} s, the walking rate's (the file ends at {float(t[-1]):g} s): give "
+            "--rest T0:T1 before the walk"
+        )
     try:
         net = metrics.metabolic_cost(t, vo2, vco2, rest=rest_s, last_s=last_s)
     except ValueError as exc:

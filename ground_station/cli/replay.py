@@ -158,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     if args.speed is not None and not args.speed >= 0:
         raise NegdampError(f"--speed must be ≥ 0, got {args.speed}")
     if not path.is_file():
-        raise NegdampError(f"{path}: no such file")
+        raise NegdampError(f"{path}: " + ("is a directory" if path.is_dir() else "no such file"))
     if args.to == "rerun":
         return _to_rerun(args, path)
     from ground_station.output import write_json  # noqa: PLC0415

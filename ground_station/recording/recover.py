@@ -21,7 +21,7 @@ def _check_paths(src: Path, dst: Path) -> None:
     """Refuse what cannot be recovered before writing anything (issue #17: an empty file "kept
     0 messages", a 5-byte one raised struct.error, a missing output folder FileNotFoundError)."""
     if not src.is_file():
-        raise NegdampError(f"{src}: no such file")
+        raise NegdampError(f"{src}: " + ("is a directory" if src.is_dir() else "no such file"))
     if src.resolve() == dst.resolve():
         raise NegdampError("recover writes a new file: -o must differ from the input")
     with src.open("rb") as f:

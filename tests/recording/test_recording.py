@@ -262,6 +262,11 @@ def test_analyze_with_calorimetry_gives_the_weir_mc_change_of_the_treadmill_prot
     # (The CSV keeps 6 decimals of L/min: agreement to well under a tenth of a percent point.)
     assert m["change_pct"] == pytest.approx(table1["mc_change_pct"], abs=0.02)
     assert m["noexo"]["net_w"] == pytest.approx(table1["noexo"]["metabolic_net_w"], rel=1e-4)
+    # A rest interval that runs into the walk's last 2 min once gave a meaningless change.
+    bad = negdamp("analyze", str(path), "--calorimetry", str(exo), str(noexo), "--rest", "0:inf",
+                  "--out", str(tmp_path / "b"))  # fmt: skip
+    assert bad.returncode == 2, bad.stderr
+    assert "runs into the last 120 s" in bad.stderr
     assert m["change_pct"] < 0  # the device helps in the model
     assert f"change {m['change_pct']:+.1f} %" in proc.stdout
     rows = (tmp_path / "a" / "metabolic.csv").read_text().splitlines()
