@@ -234,17 +234,8 @@ class PeerWatch:
         self._check(f"during its {time.monotonic() - self._t0:.1f} s")
 
 
-def warn_if_alone(
-    session: zenoh.Session,
-    what: str,
-    where: str = "",
-    after_s: float = NO_PEER_AFTER_S,
-    warn: Callable[[str], None] | None = None,
-    hint: str = "is the device running there?",
-) -> PeerWatch:
-    """A :class:`PeerWatch` of ``session``: ``what`` names the command, ``where`` its endpoints,
-    ``hint`` what is missing. Cancel it, or :meth:`~PeerWatch.finish` it, on close."""
-    return PeerWatch(session, what, where, after_s, warn, hint)
+warn_if_alone = PeerWatch
+"""Start a :class:`PeerWatch` of a session (the name its callers knew it by)."""
 
 
 def _stderr(line: str) -> None:

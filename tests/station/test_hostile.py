@@ -8,7 +8,6 @@ undecodable."""
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -25,23 +24,8 @@ from shared.config import StationConfig, TunerConfig, ZenohConfig
 from shared.errors import NegdampError
 from shared.transport import HEAD_TIMERS, CachedHeads, open_session
 from tests.helpers.system import endpoint, free_port, wait_for
+from tests.station.test_late_join import _Payload, _Sample
 from tests.station.test_station import Clock, Walker, batch, tuning_core, walk
-
-
-@dataclass
-class _Payload:
-    data: bytes
-
-    def to_bytes(self) -> bytes:
-        return self.data
-
-
-@dataclass
-class _Sample:
-    """What the station reads of a ``zenoh.Sample``."""
-
-    key_expr: str
-    payload: _Payload
 
 
 @pytest.fixture
