@@ -13,7 +13,7 @@ import tomllib
 from enum import StrEnum
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, Final, TypeVar
 
 import msgspec
 
@@ -33,11 +33,16 @@ class _Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=T
     """Base: frozen, keyword-only, unknown fields rejected."""
 
 
+LOOP_HZ_RANGE: Final = (50.0, 5000.0)
+"""The loop rates a device can be configured to (``ControllerConfig.loop_hz``); the station takes
+no other rate from a device's sample clock either."""
+
+
 class ControllerConfig(_Config, frozen=True):
     """The device's control law and its safety limits (paper §II-A,
     docs/architecture.md#control-law, #safety)."""
 
-    loop_hz: Annotated[float, msgspec.Meta(ge=50.0, le=5000.0)] = 500.0
+    loop_hz: Annotated[float, msgspec.Meta(ge=LOOP_HZ_RANGE[0], le=LOOP_HZ_RANGE[1])] = 500.0
     """Control rate; the paper's BeagleBone Black runs at 500 Hz (§II-D)."""
     filter_cutoff_hz: Annotated[float, msgspec.Meta(gt=0.1, le=50.0)] = 4.0
     """Velocity low-pass cutoff; 4 Hz from the paper's power-spectrum analysis (§II-A)."""
@@ -309,13 +314,12 @@ class TunerConfig(_Config, frozen=True):
     keep one: their TPE reads the study's whole history."""
 
     def __post_init__(self) -> None:
-        # What the tuner refuses on opening a study (ground_station.tuner.tuner), refused when
-        # the file (or the command line's --tuner) is read: a station would otherwise start,
-        # and then fail every device it meets.
-        if not 0.0 < self.beta_min < self.beta_max:
-            raise ValueError(
-                f"beta_min ({self.beta_min}) must be above 0 and below beta_max ({self.beta_max})"
-            )
+        # Checked whenever one is made (read from a file or the command line's --tuner, built
+        # or replaced in code), so that the tuner never opens a study with bounds it cannot
+        # search: a station would otherwise start, and then fail every device it meets.
+        lo, hi = self.beta_min, self.beta_max
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo < hi):
+            raise ValueError(f"beta_min ({lo}) must be above 0 and below beta_max ({hi}), finite")
         fixed = self.strategy == TunerStrategy.FIXED
         if fixed and not self.beta_min <= self.fixed_beta <= self.beta_max:
             raise ValueError(

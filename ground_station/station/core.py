@@ -50,7 +50,7 @@ from ground_station.station.syncer import JournalSyncer
 from ground_station.station.windowing import STAGGER_S, Context, Feed, Window
 from ground_station.tuner.tuner import Tuner
 from shared import protocol
-from shared.config import ControllerConfig, StationConfig
+from shared.config import LOOP_HZ_RANGE, StationConfig
 from shared.errors import NegdampError
 
 log = logging.getLogger("negdamp.ground")
@@ -98,17 +98,19 @@ clock's consecutive readings). ``journal`` runs beside ``deliver``; ``close`` an
 before the round trip's start."""
 
 
-def _loop_hz_bounds() -> tuple[float, float]:
-    """The loop rates a device can be configured to (``ControllerConfig.loop_hz``'s bounds)."""
-    info = msgspec.inspect.type_info(ControllerConfig)
-    t = next(f.type for f in getattr(info, "fields", ()) if f.name == "loop_hz")
-    lo, hi = getattr(t, "ge", None), getattr(t, "le", None)
-    if lo is None or hi is None:  # pragma: no cover (a change to ControllerConfig)
-        raise TypeError(f"ControllerConfig.loop_hz must have bounds, has {t}")
-    return float(lo), float(hi)
+LOGGED_FIRST = 20
+"""Refusals of one kind logged one by one (:func:`worth_logging`)."""
+LOG_EVERY = 1000
+"""After those, one in this many is logged."""
 
 
-_LOOP_HZ = _loop_hz_bounds()
+def worth_logging(n: int) -> bool:
+    """Log the ``n``-th refusal of a kind (a rejected message, an unknown device, a message that
+    raised): the first :data:`LOGGED_FIRST`, then one in :data:`LOG_EVERY`. Every one is
+    counted; a flood must not flood the log too."""
+    return n <= LOGGED_FIRST or not n % LOG_EVERY
+
+
 RATE_SPACINGS = 1000
 """Sample spacings the loop-rate estimate is the median of (2 s at 500 Hz)."""
 FIELDS = (
@@ -210,11 +212,11 @@ class LoopRate:
         positive = [s for s in self.spacings if s > 0.0]
         # The median spacing is the loop period within microseconds (a late tick makes one long
         # and the next short); rounded to whole Hz, the configured rates' resolution. Only a rate
-        # a device can be configured to run at counts (ControllerConfig.loop_hz): clocks that say
+        # a device can be configured to run at counts (LOOP_HZ_RANGE): clocks that say
         # 0 Hz or 10¹⁵ Hz (a broken or hostile sender) leave the rate unknown, and the windows
         # wait for the device's configuration, rather than make windows of 1 sample or none.
         hz = 1.0 / statistics.median(positive) if positive else math.inf
-        self._estimate = float(round(hz)) if _LOOP_HZ[0] <= hz <= _LOOP_HZ[1] else None
+        self._estimate = float(round(hz)) if LOOP_HZ_RANGE[0] <= hz <= LOOP_HZ_RANGE[1] else None
 
     @property
     def hz(self) -> float | None:
@@ -362,7 +364,7 @@ class StationCore:
             return True
         self.devices_refused += 1
         n = self.devices_refused
-        if n <= 20 or not n % 1000:
+        if worth_logging(n):
             log.warning(
                 "device %s ignored: this station follows %d devices already (max_devices; %d "
                 "messages of unknown devices ignored so far)",

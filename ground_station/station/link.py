@@ -37,7 +37,7 @@ import msgspec
 import numpy as np
 import zenoh
 
-from ground_station.station.core import DeviceTrack, StationCore
+from ground_station.station.core import DeviceTrack, StationCore, worth_logging
 from ground_station.station.windowing import Window
 from ground_station.viewer.live import LiveView
 from shared import keys, protocol
@@ -50,10 +50,6 @@ log = logging.getLogger("negdamp.ground")
 
 T = TypeVar("T", bound=msgspec.Struct)
 
-LOGGED_PER_REASON = 20
-"""Refused (or unhandled) messages logged one by one, per reason; after these, one in
-:data:`LOG_EVERY` (every one is counted)."""
-LOG_EVERY = 1000
 CONFIG_TIMEOUT_S = 10.0
 """How long a device's configuration query stays open."""
 
@@ -213,11 +209,11 @@ class Station:
         self.unrecovered[key] = self.unrecovered.get(key, 0) + int(miss.nb)
 
     def _reject(self, reason: Reason, what: str = "", detail: object = "") -> None:
-        """Count a refused message by reason; log the first :data:`LOGGED_PER_REASON` of each
-        reason, then one line in :data:`LOG_EVERY` (a flood must not flood the log too)."""
+        """Count a refused message by reason; log it if it is worth it, per reason
+        (:func:`~ground_station.station.core.worth_logging`: a flood must not flood the log)."""
         n = self.rejected.get(reason.value, 0) + 1
         self.rejected[reason.value] = n
-        if n <= LOGGED_PER_REASON or not n % LOG_EVERY:
+        if worth_logging(n):
             log.warning(
                 "%s rejected (%s, %d so far)%s%s",
                 what or "message",
@@ -362,15 +358,15 @@ class Station:
     def _handle(self, handler: Callable[..., None], *args: Any) -> None:
         """One message to its handler. A message that still makes one raise (a case no check
         foresaw) is dropped, counted (``errors`` in the summary) and logged with its traceback
-        (the first :data:`LOGGED_PER_REASON`): it costs the session nothing else. A
-        :class:`NegdampError` is the station's, not the message's, and ends it."""
+        (as :func:`~ground_station.station.core.worth_logging` says): it costs the session
+        nothing else. A :class:`NegdampError` is the station's, not the message's, and ends it."""
         try:
             handler(*args)
         except NegdampError:
             raise  # not this message's fault (a study that cannot be opened): the station's end
         except Exception:
             self.errors += 1
-            if self.errors <= LOGGED_PER_REASON or not self.errors % LOG_EVERY:
+            if worth_logging(self.errors):
                 log.exception("a message could not be handled (%d so far); dropped", self.errors)
 
     def poll(self) -> int:

@@ -225,13 +225,12 @@ def _check_settings(
     device_id: str, user_id: str, c: TunerConfig, sampler: str, candidates: int
 ) -> None:
     """Every setting checked before any I/O, each error naming its setting (a TunerConfig made
-    in code, e.g. by ``msgspec.structs.replace``, is not validated by msgspec)."""
+    in code, e.g. by ``msgspec.structs.replace``, is not validated against its fields' bounds by
+    msgspec; the bounds of β and the fixed β, checked across fields, are the config's own
+    ``__post_init__``'s, which runs however it is made)."""
     for what, value in (("device_id", device_id), ("user_id", user_id)):
         if not isinstance(value, str) or not _ID_RE.fullmatch(value):
             raise ValueError(f"{what} must match {_ID_RE.pattern}, got {value!r}")
-    lo, hi = c.beta_min, c.beta_max
-    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
-        raise ValueError(f"need finite 0 < beta_min < beta_max, got beta_min={lo}, beta_max={hi}")
     if isinstance(c.seed, bool) or not 0 <= c.seed < 2**32:
         raise ValueError(f"seed must be an integer in [0, 2**32), got {c.seed!r}")
     if isinstance(c.n_startup_trials, bool) or c.n_startup_trials < 0:
@@ -243,8 +242,6 @@ def _check_settings(
         )
     if isinstance(c.history, bool) or not isinstance(c.history, int) or c.history < 3:
         raise ValueError(f"history must be an integer >= 3, got {c.history!r}")
-    if c.strategy == "fixed" and not (math.isfinite(c.fixed_beta) and lo <= c.fixed_beta <= hi):
-        raise ValueError(f"fixed_beta must be in [{lo}, {hi}], got {c.fixed_beta}")
     if isinstance(candidates, bool) or not isinstance(candidates, int) or candidates < 1:
         raise ValueError(f"candidates must be a positive integer, got {candidates!r}")
     step = c.max_step
