@@ -41,6 +41,10 @@ receive wait for the loop's next drain (a few hundred thousand samples a second)
 backpressure toward the sender, whose own congestion control decides what it sends. Large enough
 that a flood of 10 000 never fills the β channel, so a stop behind it in the socket is not held up
 by β junk (docs/reliability.md)."""
+JUNK_QUEUE = 4096
+"""Mode payloads that did not decode held until their reason is counted (at most 16 MB, at the
+largest payload a command may have): room for a burst, so that the drain reaches a stop behind
+thousands of them in a few ticks."""
 CLOCK_EVERY = 32
 """Samples drained between two reads of the clock (~30–60 µs of draining)."""
 
@@ -145,6 +149,9 @@ class ZenohLink:
         self.rejected: dict[str, int] = {}
         """Mode payloads refused in :meth:`drain` because they do not decode, by reason (the
         status adds them to the loop's own rejections)."""
+        self._junk: collections.deque[bytes] = collections.deque()
+        """Mode payloads that do not decode, waiting for their reason to be counted; at most
+        ``JUNK_QUEUE``."""
         self._stations: dict[str, int | None] = {}
         """Live station tokens: key → the session's epoch (None: not a session key)."""
         self.station_epochs: frozenset[int] = frozenset()
@@ -195,26 +202,32 @@ class ZenohLink:
         clock, then more until ``now()`` (read every ``CLOCK_EVERY``) reaches ``until``. The
         floor is for a loop that runs late, with no slack before its next deadline: it still
         takes up a stop and a β every tick (a saturated fleet's commands waited seconds without
-        it, docs/benchmarks.md). Mode commands first, each decoded as it is taken, so no junk and
-        no β stands between the loop and a stop; β with what is left. Every sample taken is
-        queued or counted."""
+        it, docs/benchmarks.md). Mode commands first, each checked as it is taken, so no junk and
+        no β stands between the loop and a stop; β with what is left; then the reasons of the
+        junk found, with the time that is left. Every sample taken is queued or counted."""
         left = self._drain_modes(RECEIVE_PER_TICK, until, now)
         if left:
             self._drain_betas(left, until, now)
+        if self._junk:
+            self._sort_junk(until, now)
 
     def _drain_modes(self, left: int, until: float, now: Callable[[], float]) -> int:
         """Drain the mode channel (see :meth:`drain`); returns what is left of the budget.
 
-        Each payload is decoded here (~1 µs): one that does not decode is counted by reason and
-        goes no further, so junk neither takes a place in a queue nor stands before a command;
-        one that does goes to :attr:`priority`, which the loop drains whole next tick (its
-        session and seq checked there). A full :attr:`priority` ends the drain of modes for this
-        tick, nothing pushed out: the rest waits in Zenoh's channel, in order, for the next."""
+        Each payload is checked here (``Codec.check``, ~1 µs, a third of working out why junk is
+        junk): one that decodes goes to :attr:`priority`, which
+        the loop drains whole next tick (its session and seq checked there); one that does not
+        waits in a queue of its own for its reason to be counted (:meth:`_sort_junk`), so junk
+        neither takes a place before a command nor slows the drain that reaches a stop behind it
+        (a flood of 5 000 junk modes ahead of a stop held it up 20–40 ms when each was fully
+        decoded here, docs/reliability.md). A full :attr:`priority` or junk queue ends the drain
+        of modes for this tick, nothing pushed out: the rest waits in Zenoh's channel, in order,
+        for the next."""
         recv = self._mode_rx.try_recv
-        priority, rejected = self.priority, self.rejected
-        decode = protocol.MODE_COMMAND.decode
+        priority, junk = self.priority, self._junk
+        check, bad = protocol.MODE_COMMAND.check, protocol.DECODE_ERRORS
         taken = 0
-        while taken < left and len(priority) < PRIORITY_QUEUE:
+        while taken < left and len(priority) < PRIORITY_QUEUE and len(junk) < JUNK_QUEUE:
             if taken and not taken % CLOCK_EVERY and now() >= until:
                 break
             sample = recv()
@@ -227,13 +240,30 @@ class ZenohLink:
                 continue
             raw = payload.to_bytes()
             try:
-                decode(raw)
-            except protocol.Rejected as exc:
-                reason = exc.reason.value
-                rejected[reason] = rejected.get(reason, 0) + 1
+                check(raw)
+            except bad:
+                junk.append(raw)
                 continue
             priority.append(raw)
         return left - taken
+
+    def _sort_junk(self, until: float, now: Callable[[], float]) -> None:
+        """Count the reason of each mode payload :meth:`_drain_modes` found did not decode: the
+        first ``CLOCK_EVERY`` whatever the clock, then until ``now()`` reaches ``until``."""
+        junk, rejected = self._junk, self.rejected
+        decode = protocol.MODE_COMMAND.decode
+        done = 0
+        while junk:
+            if done and not done % CLOCK_EVERY and now() >= until:
+                return
+            done += 1
+            try:
+                decode(junk.popleft())
+            except protocol.Rejected as exc:
+                reason = exc.reason.value
+                rejected[reason] = rejected.get(reason, 0) + 1
+            else:  # cannot happen (check() refused it); counted rather than lost
+                rejected["schema"] = rejected.get("schema", 0) + 1
 
     def _drain_betas(self, left: int, until: float, now: Callable[[], float]) -> None:
         """Drain the β channel (see :meth:`drain`)."""

@@ -266,6 +266,10 @@ class Rejected(Exception):  # noqa: N818 (a verdict, not an error of the receive
         self.detail = detail
 
 
+DECODE_ERRORS = (msgspec.ValidationError, msgspec.DecodeError, UnicodeDecodeError)
+"""What :attr:`Codec.check` raises for a payload that is not the message."""
+
+
 class _Header(msgspec.Struct):
     v: Any = None
     """Only the version, for a precise rejection reason."""
@@ -284,6 +288,10 @@ class Codec(Generic[M]):
         self.kind = kind
         self.max_bytes = max_bytes
         self._dec = msgspec.json.Decoder(kind, strict=True)
+        self.check = self._dec.decode
+        """The bare decode: the message, or one of :data:`DECODE_ERRORS` (~1 µs for junk, a
+        third of :meth:`decode`, which also works out the reason). For sorting a flood; the
+        payload's size is the caller's to check."""
         self._hdr = msgspec.json.Decoder(_Header)
         self._enc = msgspec.json.Encoder()
 

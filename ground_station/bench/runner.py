@@ -12,6 +12,7 @@ from ground_station.bench.common import BenchResult
 from ground_station.bench.controller import bench_controller
 from ground_station.bench.course import bench_course
 from ground_station.bench.day import bench_day
+from ground_station.bench.drain import bench_drain
 from ground_station.bench.fleet import bench_fleet
 from ground_station.bench.fuzz_bench import bench_fuzz
 from ground_station.bench.recording import bench_recording
@@ -26,6 +27,7 @@ from ground_station.output import run_dir
 
 BENCHMARKS: dict[str, Callable[[int], BenchResult | list[BenchResult]]] = {
     "controller": bench_controller,
+    "drain": bench_drain,
     "can-servo": bench_can_servo,
     "course": bench_course,
     "treadmill": bench_treadmill,

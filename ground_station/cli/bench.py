@@ -14,6 +14,7 @@ if TYPE_CHECKING:  # the benchmarks (scipy, numba, Optuna, …) load only when t
 
 NAMES = (
     "controller",
+    "drain",
     "can-servo",
     "course",
     "treadmill",

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from device import link as link_module
 from device.backends.sim import SimBackend
 from device.link import CLOCK_EVERY, COMMAND_QUEUE, Publisher, ZenohLink
 from device.memory_link import MemoryLink
@@ -558,6 +559,29 @@ def test_junk_or_forged_stops_behind_a_stop_never_push_it_out(
     assert core.counters.rejected == {"stale": 200}  # every forged one, none dropped
     assert link.rejected == {"schema": 200}
     assert popped == 201
+
+
+def test_junk_ahead_of_a_stop_is_set_aside_and_counted_within_its_bound(
+    zlink: tuple[zenoh.Session, ZenohLink], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The drain sets junk mode payloads aside and counts their reasons after: at most
+    JUNK_QUEUE of them (10 here) a drain, then it takes no more modes that drain, so a stop
+    behind 30 junk comes in the fourth drain, none of the junk dropped and every one counted by
+    its reason."""
+    monkeypatch.setattr(link_module, "JUNK_QUEUE", 10)
+    session, link = zlink
+    for i in range(30):
+        junk = b'{"v":1,"junk":%d}' % i if i % 3 else b"not json %d" % i
+        session.put(keys.cmd_mode("t1"), junk)
+    stop = mode_cmd(1, "stop")[1]
+    session.put(keys.cmd_mode("t1"), stop)
+    for _ in range(3):
+        link.drain(1.0, lambda: 0.0)
+        assert not link.priority
+    assert link.rejected == {"schema": 20, "malformed": 10}
+    link.drain(1.0, lambda: 0.0)
+    assert list(link.priority) == [stop]
+    assert link.overflow == link.too_large == 0
 
 
 def test_the_drain_keeps_to_its_time_bound(zlink: tuple[zenoh.Session, ZenohLink]) -> None:
