@@ -43,6 +43,8 @@ MIN_TREADMILL_MINUTES = 3.5
 _C = ControllerConfig()
 BETA = types.number(ge=_C.beta_min, le=_C.beta_max, unit="N·m·s/rad", why="the device's β range")
 _WINDOW_S = TunerConfig().window_s
+_MIN_COURSE_S = 10.0
+"""tune-eval's shortest course: one segment (ground_station.offline.tune_eval.MIN_SEGMENT_S)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -173,7 +175,9 @@ def _tune_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--course-seed", type=types.seed, default=0, help="seed of the first course")
     p.add_argument(
         "--course-minutes",
-        type=types.number(gt=0.0, le=600.0, unit="min"),
+        type=types.number(
+            ge=_MIN_COURSE_S / 60.0, le=600.0, unit="min", why="one segment of 10 s at least"
+        ),
         default=5.0,
         help="length of each course (default 5)",
     )
@@ -285,7 +289,11 @@ def _print_treadmill_tables(res: experiments.TreadmillResult) -> None:
             ],
         )
     )
-    sd = f" ± {res.sd_mc_change_pct:.1f}" if len(subs) > 1 else " (one subject: no SD)"
+    sd = (
+        " (one subject: no SD)"
+        if res.sd_mc_change_pct is None
+        else f" ± {res.sd_mc_change_pct:.1f}"
+    )
     print(f"\nMC change {res.mean_mc_change_pct:.1f}{sd} % (paper: −7.2 ± 2.6 %)")
 
 
@@ -433,7 +441,9 @@ def _print_sweep(res: experiments.SweepResult, terrains: list[Terrain]) -> None:
         "weight that balances the two terms' spread: w_jerk = "
         f"{'— (jerk does not vary with β)' if w is None else f'{w:.4g}'}"
     )
-    verdict = "yes" if res.ordering_as_paper else "no"
+    verdict = {True: "yes", False: "no", None: "— (needs stair ascent, level and stair descent)"}[
+        res.ordering_as_paper
+    ]
     print(f"pooled best β ordered as in the paper (ascent > level > descent): {verdict}")
     for warning in res.warnings:
         print(f"warning: {warning}")

@@ -154,7 +154,8 @@ class TreadmillResult(msgspec.Struct, frozen=True, kw_only=True):
     seed: int
     subjects: list[SubjectResult]
     mean_mc_change_pct: float
-    sd_mc_change_pct: float
+    sd_mc_change_pct: float | None
+    """None with one subject (no SD)."""
 
 
 def _treadmill_condition(
@@ -261,7 +262,7 @@ def treadmill(
         seed=seed,
         subjects=out,
         mean_mc_change_pct=float(mc.mean()),
-        sd_mc_change_pct=float(mc.std(ddof=1)) if mc.size > 1 else 0.0,
+        sd_mc_change_pct=float(mc.std(ddof=1)) if mc.size > 1 else None,
     )
 
 
@@ -364,8 +365,9 @@ class SweepResult(msgspec.Struct, frozen=True, kw_only=True):
     pooled_best: list[SweepBest]
     best_beta: dict[str, float]
     """Per terrain: the pooled curve's best β."""
-    ordering_as_paper: bool
-    """Pooled best β highest on stair ascent, lowest on stair descent, level in between (§III)."""
+    ordering_as_paper: bool | None
+    """Pooled best β highest on stair ascent, lowest on stair descent, level in between (§III);
+    None when the sweep lacks one of those three terrains (it cannot be judged)."""
     warnings: list[str]
     """What the numbers cannot carry (a curve inside one window's noise), in words."""
 
@@ -571,12 +573,10 @@ def best_of_curve(points: Sequence[SweepPoint]) -> SweepBest:
     )
 
 
-def _ordered_as_paper(best: dict[str, float]) -> bool:
-    """Best β highest on stair ascent, lowest on stair descent, level in between (paper §III)."""
+def _ordered_as_paper(best: dict[str, float]) -> bool | None:
+    """Best β highest on stair ascent, lowest on stair descent, level in between (paper §III);
+    None without all three terrains."""
     sa, lv, sd = (t.value for t in (Terrain.STAIR_ASCENT, Terrain.LEVEL, Terrain.STAIR_DESCENT))
-    return (
-        all(t in best for t in (sa, lv, sd))
-        and best[sa] >= best[lv]
-        and best[lv] >= best[sd]
-        and best[sa] > best[sd]
-    )
+    if not all(t in best for t in (sa, lv, sd)):
+        return None
+    return best[sa] >= best[lv] and best[lv] >= best[sd] and best[sa] > best[sd]

@@ -190,17 +190,27 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
+MIN_SEGMENT_S = 10.0
+"""The shortest segment of a random course (five 2 s windows)."""
+
+
 def random_course(seed: int, seconds: float) -> CourseConfig:
-    """Walking terrains in random order (never the same twice in a row), 20–45 s each."""
+    """Walking terrains in random order (never the same twice in a row), 20–45 s each, the last
+    cut to end at ``seconds`` exactly: a remainder under ``MIN_SEGMENT_S`` lengthens the segment
+    before it instead (so a course is never longer than asked)."""
     rng = np.random.default_rng(seed)
     segs: list[Segment] = []
     total = 0.0
     prev: Terrain | None = None
-    while total < seconds:
+    while seconds - total > 1e-9:
+        left = seconds - total
+        if segs and left < MIN_SEGMENT_S:
+            last = segs[-1]
+            segs[-1] = Segment(terrain=last.terrain, duration_s=last.duration_s + left)
+            break
         choices = [t for t in WALKING if t is not prev]
         terr = choices[int(rng.integers(len(choices)))]
-        dur = float(np.round(rng.uniform(20.0, 45.0), 1))
-        dur = max(dur, 10.0) if total + dur <= seconds else max(10.0, seconds - total)
+        dur = min(float(np.round(rng.uniform(20.0, 45.0), 1)), left)
         segs.append(Segment(terrain=terr, duration_s=dur))
         total += dur
         prev = terr

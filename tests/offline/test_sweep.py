@@ -3,12 +3,14 @@ range, interior or not, the curve's range against one window's SD; hand-computab
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
 
 from ground_station.offline import experiments
 from ground_station.offline.experiments import SweepPoint, best_of_curve
+from ground_station.offline.tune_eval import MIN_SEGMENT_S, random_course
 from shared.config import DEFAULT_SUBJECT, CourseConfig, Segment, Terrain
 
 BETAS = (1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5)
@@ -156,3 +158,23 @@ def test_status_reader_keeps_each_device_s_latest_line(tmp_path) -> None:  # typ
         "[ 13 s/90 s] exo1: 499.9 Hz, β 2.10, 3 windows (1 failed) | "
         "exo2: — Hz, β —, 0 windows (0 failed)"
     )
+
+
+def test_the_paper_s_ordering_is_judged_only_with_its_three_terrains() -> None:
+    """Best β highest on stairs up, lowest on stairs down (§III): None without one of them."""
+    sa, lv, sd = (t.value for t in (Terrain.STAIR_ASCENT, Terrain.LEVEL, Terrain.STAIR_DESCENT))
+    assert experiments._ordered_as_paper({sa: 2.0, lv: 1.5, sd: 1.1}) is True
+    assert experiments._ordered_as_paper({sa: 1.0, lv: 1.5, sd: 1.1}) is False
+    assert experiments._ordered_as_paper({lv: 1.5}) is None
+    assert experiments._ordered_as_paper({sa: 2.0, lv: 1.5}) is None
+
+
+@pytest.mark.parametrize("seconds", [10.0, 12.5, 29.0, 47.3, 300.0])
+def test_a_random_course_is_as_long_as_asked(seconds: float) -> None:
+    """tune-eval's courses end at their length (a short remainder lengthens the segment before
+    it instead of overshooting), every segment 10 s at least, no terrain twice in a row."""
+    for seed in range(20):
+        segs = random_course(seed, seconds).segments
+        assert sum(s.duration_s for s in segs) == pytest.approx(seconds, abs=1e-6)
+        assert all(s.duration_s >= MIN_SEGMENT_S - 1e-9 for s in segs), segs
+        assert all(a.terrain is not b.terrain for a, b in itertools.pairwise(segs))
