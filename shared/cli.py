@@ -10,6 +10,7 @@ Each subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import io
 import os
@@ -76,21 +77,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     return _run(name, module, ns)
 
 
-def _stdout_for_python_only() -> None:
+def _stdout_for_python_only() -> bool:
     """Give Python's ``sys.stdout`` a descriptor of its own and point descriptor 1 at stderr.
 
     Zenoh's log (``--log-level``) is written by its Rust side to descriptor 1, which would mix
     it into what a command prints as its result (``negdamp command``'s confirmation, ``config
     show``'s TOML); the project's promise is that logs go to stderr. What Python prints still
     goes to the real stdout, buffered as before; a child process that inherits descriptor 1
-    writes to stderr (every child the commands start has its output redirected anyway)."""
+    writes to stderr (every child the commands start has its output redirected anyway).
+    Returns whether descriptor 1 now points at stderr."""
     out = sys.stdout
     try:
         fd = out.fileno()
     except (AttributeError, OSError, ValueError):  # not a real file (embedded, captured)
-        return
+        return False
     if fd != 1:
-        return
+        return False
     out.flush()
     raw = io.FileIO(os.dup(1), "w")
     unbuffered = isinstance(getattr(out, "buffer", None), io.FileIO)  # python -u
@@ -103,11 +105,76 @@ def _stdout_for_python_only() -> None:
         write_through=bool(getattr(out, "write_through", False)),
     )
     os.dup2(2, 1)
+    return True
+
+
+class _StderrThatOutlivesItsReader(io.TextIOBase):
+    """``sys.stderr`` that, once its reader has gone (``2>&1 | head -1``), sends the rest
+    nowhere instead of raising :class:`BrokenPipeError`. A progress line or a warning written
+    during a command's clean-up would otherwise end it there: ``negdamp record`` then never
+    closed its recording (no footer, the JSON summary never written) and hung at exit on its
+    writer's thread. Descriptors 2, and 1 when it points at stderr, go to ``os.devnull``, so
+    Zenoh's Rust log and child processes stop writing to the closed pipe too."""
+
+    def __init__(self, inner: io.TextIOBase, also_fd1: bool) -> None:
+        self._inner = inner
+        self._also_fd1 = also_fd1
+
+    def write(self, s: str) -> int:
+        try:
+            return self._inner.write(s)
+        except BrokenPipeError:
+            self._gone()
+            return len(s)
+
+    def flush(self) -> None:
+        try:
+            self._inner.flush()
+        except BrokenPipeError:
+            self._gone()
+
+    def _gone(self) -> None:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, self._inner.fileno())
+            if self._also_fd1:
+                os.dup2(devnull, 1)
+        finally:
+            os.close(devnull)
+        with contextlib.suppress(OSError):
+            self._inner.flush()  # what was left in its buffer: to devnull now
+
+    def fileno(self) -> int:
+        return self._inner.fileno()
+
+    def isatty(self) -> bool:
+        return self._inner.isatty()
+
+    def writable(self) -> bool:
+        return True
+
+    @property
+    def encoding(self) -> str:  # type: ignore[override]
+        return str(self._inner.encoding)
+
+    @property
+    def errors(self) -> str | None:  # type: ignore[override]
+        return self._inner.errors
+
+
+def _stderr_outlives_its_reader(also_fd1: bool) -> None:
+    """Wrap ``sys.stderr`` (a real file only) in :class:`_StderrThatOutlivesItsReader`."""
+    err = sys.stderr
+    try:
+        err.fileno()
+    except (AttributeError, OSError, ValueError):  # not a real file (embedded, captured)
+        return
+    sys.stderr = _StderrThatOutlivesItsReader(cast(io.TextIOBase, err), also_fd1)
 
 
 def _run(name: str, module: Subcommand, ns: argparse.Namespace) -> int:
     """The subcommand, its clean errors and exit codes."""
-    _stdout_for_python_only()
+    _stderr_outlives_its_reader(also_fd1=_stdout_for_python_only())
     try:
         return module.run(ns)
     except NegdampError as exc:

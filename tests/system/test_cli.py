@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from device.rt import CPU_LATENCY_QOS
-from tests.conftest import negdamp
+from tests.conftest import ROOT, negdamp
 from tests.helpers.system import free_port
 
 GOOD_SUBJECT = 'subject_id = "P1"\nheight_m = 1.70\nmass_kg = 62.0\n'
@@ -155,7 +155,7 @@ def test_sim_tune_eval_table_json_and_figure(tmp_path: Path) -> None:
     ("args", "needle"),
     [
         (["--subjects", "0"], "argument --subjects: must be in [1, 200], got 0"),
-        (["--course-minutes", "-1"], "argument --course-minutes: must be more than 0 min"),
+        (["--course-minutes", "0.1"], "argument --course-minutes: must be in [0.166667, 600] min"),
         (["--variants", "gp"], "invalid choice: 'gp'"),
     ],
 )
@@ -341,6 +341,33 @@ def test_record_and_replay_to_zenoh_warn_when_no_peer_is_there(
     assert proc.returncode == 0, proc.stderr
     assert f"negdamp replay: warning: {alone}{port} during its " in proc.stderr
     assert "is a station, recorder or router listening there?" in proc.stderr
+
+
+def test_record_whose_stderr_reader_has_gone_still_finishes_its_recording(
+    tmp_path: Path,
+) -> None:
+    """``negdamp record 2>&1 | head -1``: the reader of stderr leaves after the first line. The
+    no-peer warning at its end then raised BrokenPipeError before the recording was closed: no
+    JSON, and the process hung at exit until killed. Now the rest goes nowhere and the command
+    finishes as if stderr were open."""
+    out, summary = tmp_path / "r.mcap", tmp_path / "r.json"
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "shared.cli", "record", "--listen", f"tcp/127.0.0.1:{port}",
+         "-o", str(out), "--json", str(summary), "--duration", "4"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        assert proc.stderr is not None
+        assert proc.stderr.readline().startswith(b"negdamp record: recording")
+        proc.stderr.close()  # as `head -1` does
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert json.loads(summary.read_text())["path"] == str(out)
+    assert out.read_bytes().endswith(b"\x89MCAP0\r\n")  # finished: footer and closing magic
 
 
 def test_ground_warns_when_no_peer_is_there(tmp_path: Path) -> None:
