@@ -27,6 +27,13 @@ a key it reports on, and replaying to Zenoh cannot republish it."""
 SCHEMA_NAME = "negdamp.Quarantined"
 UNKNOWN_KEY = "unknown_key"
 """The reason of a message on a ``negdamp/**`` key that no codec speaks."""
+TOO_MANY_KEYS = "too_many_keys"
+"""The reason of a message that decodes, on a key beyond the recorder's :data:`MAX_CHANNELS`."""
+MAX_CHANNELS = 4096
+"""Channels a recording opens at most, one per key (a lab of 256 devices uses ~1 500): beyond
+them a peer inventing device ids (a network without access control) would grow the file's
+channel table and the writer's memory without bound; their messages are quarantined instead,
+kept whole."""
 MAX_KEPT_BYTES = 64 * 1024
 """Raw bytes kept per quarantined message: enough to see what was sent, while a peer flooding
 megabyte payloads cannot fill the disk a megabyte at a time (``size`` keeps the real length)."""
@@ -40,7 +47,7 @@ class Quarantined(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     key: Annotated[str, msgspec.Meta(max_length=4096)]
     """The Zenoh key it came on."""
     reason: Annotated[str, msgspec.Meta(pattern=r"^[a-z_]{1,40}$")]
-    """A :class:`shared.protocol.Reason` value, or ``unknown_key``."""
+    """A :class:`shared.protocol.Reason` value, ``unknown_key`` or ``too_many_keys``."""
     detail: Annotated[str, msgspec.Meta(max_length=MAX_DETAIL)]
     size: Annotated[int, msgspec.Meta(ge=0)]
     """The payload's length in bytes."""

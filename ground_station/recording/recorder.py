@@ -103,6 +103,7 @@ class McapSink:
         self._w.add_metadata("session", metadata)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self.max_channels = quarantine.MAX_CHANNELS
         self.messages = 0
         self.quarantined = quarantine.Skipped()
         """Messages written to the quarantine channel (of ``messages``), by key and reason."""
@@ -153,6 +154,11 @@ class McapSink:
         caller's ``quarantine.verdict`` of it, if it has one. True if it went to its own
         channel."""
         bad = quarantine.verdict(key, payload) if isinstance(verdict, Unchecked) else verdict
+        if bad is None and key not in self._channels and len(self._channels) >= self.max_channels:
+            bad = (
+                quarantine.TOO_MANY_KEYS,
+                f"the recording has its {self.max_channels} channels already",
+            )
         if bad is None:
             kind = protocol.kind_of(key)
             assert kind is not None  # verdict() decoded it with this kind's codec

@@ -237,6 +237,34 @@ def test_the_sink_quarantines_what_does_not_decode(tmp_path: Path) -> None:
     assert quarantine.decode(_raw_messages(path)[0]).truncated
 
 
+def test_keys_beyond_the_channel_limit_are_kept_in_quarantine(tmp_path: Path) -> None:
+    """A peer inventing device ids gets a channel per key up to the sink's limit (3 here);
+    messages on further keys, though they decode, are kept whole in the quarantine channel
+    (always opened), and keys that have a channel keep it."""
+    path = tmp_path / "s.mcap"
+    sink = McapSink(path, {})
+    sink.max_channels = 3
+    cmd = protocol.BETA_COMMAND.encode(protocol.BetaCommand(seq=1, t_mono_s=1.0, epoch=1, beta=1.5))
+    written = [sink.write(f"negdamp/exo{i}/cmd/beta", cmd, i + 1, 0) for i in range(5)]
+    assert not sink.write("negdamp/exo0/status", b"junk", 6, 0)
+    written.append(sink.write("negdamp/exo0/cmd/beta", cmd, 7, 0))
+    sink.close()
+    assert written == [True, True, True, False, False, True]
+    _by_key, by_reason, good = _validate(path)
+    assert good == 4  # exo0 twice, exo1, exo2
+    assert by_reason == {
+        **{(f"negdamp/exo{i}/cmd/beta", quarantine.TOO_MANY_KEYS): 1 for i in (3, 4)},
+        ("negdamp/exo0/status", "malformed"): 1,
+    }
+    with path.open("rb") as f:
+        kept = [
+            quarantine.decode(m.data)
+            for _, ch, m in make_reader(f).iter_messages()
+            if ch.topic == quarantine.TOPIC
+        ]
+    assert [base64.b64decode(q.data_b64) for q in kept[:2]] == [cmd] * 2  # kept whole
+
+
 def test_the_publish_time_read_from_the_decoded_message_is_the_byte_scan_s() -> None:
     """The recorder takes a valid message's publish time from the message it decoded to check it
     (no second pass over the bytes): the same ns as the scan of the bytes, which bad ones keep."""
