@@ -307,6 +307,8 @@ def finish(fleet: Fleet, qos: CpuLatencyRequest | None) -> list[protocol.Status]
     if qos is not None:
         qos.close()
     stats = fleet.timer.stats()
+    for link in fleet.links:
+        link.settle()  # the junk still set aside: counted in the last status
     finals = [core.status(clock.now(), stats, 0.0) for core in fleet.cores]
     for link, final in zip(fleet.links, finals, strict=True):
         link.send("status", final)

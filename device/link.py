@@ -42,9 +42,11 @@ backpressure toward the sender, whose own congestion control decides what it sen
 that a flood of 10 000 never fills the β channel, so a stop behind it in the socket is not held up
 by β junk (docs/reliability.md)."""
 JUNK_QUEUE = 4096
-"""Mode payloads that did not decode held until their reason is counted (at most 16 MB, at the
-largest payload a command may have): room for a burst, so that the drain reaches a stop behind
-thousands of them in a few ticks."""
+"""Mode payloads that did not decode held until their reason is counted (at most 16 MB a link, at
+the largest payload a command may have): room for a burst, so that the drain reaches a stop
+behind thousands of them in a few ticks. Beyond it, the reason is counted as each is taken."""
+SORT_FLOOR = 8
+"""Junk payloads whose reason is counted each drain whatever the clock (~4 µs each)."""
 CLOCK_EVERY = 32
 """Samples drained between two reads of the clock (~30–60 µs of draining)."""
 
@@ -204,7 +206,8 @@ class ZenohLink:
         takes up a stop and a β every tick (a saturated fleet's commands waited seconds without
         it, docs/benchmarks.md). Mode commands first, each checked as it is taken, so no junk and
         no β stands between the loop and a stop; β with what is left; then the reasons of the
-        junk found, with the time that is left. Every sample taken is queued or counted."""
+        junk set aside, with the time that is left (``SORT_FLOOR`` at least). Every sample taken
+        is queued, set aside (counted by :meth:`settle` at the latest) or counted."""
         left = self._drain_modes(RECEIVE_PER_TICK, until, now)
         if left:
             self._drain_betas(left, until, now)
@@ -215,19 +218,19 @@ class ZenohLink:
         """Drain the mode channel (see :meth:`drain`); returns what is left of the budget.
 
         Each payload is checked here (``Codec.check``, ~1 µs, a third of working out why junk is
-        junk): one that decodes goes to :attr:`priority`, which
-        the loop drains whole next tick (its session and seq checked there); one that does not
-        waits in a queue of its own for its reason to be counted (:meth:`_sort_junk`), so junk
-        neither takes a place before a command nor slows the drain that reaches a stop behind it
-        (a flood of 5 000 junk modes ahead of a stop held it up 20–40 ms when each was fully
-        decoded here, docs/reliability.md). A full :attr:`priority` or junk queue ends the drain
-        of modes for this tick, nothing pushed out: the rest waits in Zenoh's channel, in order,
-        for the next."""
+        junk): one that decodes goes to :attr:`priority`, which the loop drains whole next tick
+        (its session and seq checked there); one that does not is set aside for its reason to be
+        counted after the β channel (:meth:`_sort_junk`), so junk neither takes a place before a
+        command nor slows the drain that reaches a stop behind it (a flood of 2 500 junk modes
+        ahead of a stop held it up 20–40 ms when each was fully decoded here, docs/reliability.md).
+        With ``JUNK_QUEUE`` set aside already, the reason is counted on the spot: the drain never
+        stops for junk. A full :attr:`priority` ends the drain of modes for this tick, nothing
+        pushed out: the rest waits in Zenoh's channel, in order, for the next."""
         recv = self._mode_rx.try_recv
         priority, junk = self.priority, self._junk
         check, bad = protocol.MODE_COMMAND.check, protocol.DECODE_ERRORS
         taken = 0
-        while taken < left and len(priority) < PRIORITY_QUEUE and len(junk) < JUNK_QUEUE:
+        while taken < left and len(priority) < PRIORITY_QUEUE:
             if taken and not taken % CLOCK_EVERY and now() >= until:
                 break
             sample = recv()
@@ -242,28 +245,41 @@ class ZenohLink:
             try:
                 check(raw)
             except bad:
-                junk.append(raw)
+                if len(junk) < JUNK_QUEUE:
+                    junk.append(raw)
+                else:
+                    self._count_junk(raw)
                 continue
             priority.append(raw)
         return left - taken
 
+    def _count_junk(self, raw: bytes) -> None:
+        """Count the reason a mode payload that does not decode is refused for."""
+        try:
+            protocol.MODE_COMMAND.decode(raw)
+        except protocol.Rejected as exc:
+            reason = exc.reason.value
+        else:  # cannot happen (check() refused it); counted rather than lost
+            reason = protocol.Reason.SCHEMA.value
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
     def _sort_junk(self, until: float, now: Callable[[], float]) -> None:
-        """Count the reason of each mode payload :meth:`_drain_modes` found did not decode: the
-        first ``CLOCK_EVERY`` whatever the clock, then until ``now()`` reaches ``until``."""
-        junk, rejected = self._junk, self.rejected
-        decode = protocol.MODE_COMMAND.decode
+        """Count the reasons of the junk :meth:`_drain_modes` set aside: the first
+        ``SORT_FLOOR`` whatever the clock (so that a loop with no slack still makes progress),
+        then until ``now()`` (read every ``SORT_FLOOR``) reaches ``until``."""
+        junk, count = self._junk, self._count_junk
         done = 0
         while junk:
-            if done and not done % CLOCK_EVERY and now() >= until:
+            if done and not done % SORT_FLOOR and now() >= until:
                 return
             done += 1
-            try:
-                decode(junk.popleft())
-            except protocol.Rejected as exc:
-                reason = exc.reason.value
-                rejected[reason] = rejected.get(reason, 0) + 1
-            else:  # cannot happen (check() refused it); counted rather than lost
-                rejected["schema"] = rejected.get("schema", 0) + 1
+            count(junk.popleft())
+
+    def settle(self) -> None:
+        """Count the reasons of every junk payload still set aside (at most ``JUNK_QUEUE``,
+        ~4 µs each): before the device's last status, so that it counts everything taken."""
+        while self._junk:
+            self._count_junk(self._junk.popleft())
 
     def _drain_betas(self, left: int, until: float, now: Callable[[], float]) -> None:
         """Drain the β channel (see :meth:`drain`)."""

@@ -60,6 +60,9 @@ class MemoryLink:
     def drain(self, until: float, now: Callable[[], float]) -> None:
         """Nothing to move: commands are put straight into the queues the loop validates."""
 
+    def settle(self) -> None:
+        """Nothing taken and uncounted."""
+
     def send(self, kind: str, msg: msgspec.Struct) -> bool:
         """Keep the message; always accepted."""
         self.messages.append((kind, msg))

@@ -108,6 +108,11 @@ class Link(Protocol):
         tick, in its slack, on its own thread (no other thread does Python work per command)."""
         ...
 
+    def settle(self) -> None:
+        """Count what :meth:`drain` has taken but not yet counted (its reasons, for junk), so
+        that the last status counts everything; called once, at shutdown."""
+        ...
+
     def send(
         self, kind: str, msg: protocol.TelemetryBatch | protocol.Status | protocol.Event
     ) -> bool: ...

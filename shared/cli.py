@@ -10,15 +10,17 @@ Each subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
 import io
 import os
 import sys
 from collections.abc import Sequence
-from typing import Protocol, cast
+from typing import TYPE_CHECKING, Protocol, TextIO, cast
 
 from shared.errors import NegdampError
+
+if TYPE_CHECKING:
+    from _typeshed import ReadableBuffer
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "device": ("device.cli", "the device: 500 Hz loop, simulated or hardware backend, over Zenoh"),
@@ -77,15 +79,57 @@ def main(argv: Sequence[str] | None = None) -> int:
     return _run(name, module, ns)
 
 
+class _OutlivesItsReader(io.FileIO):
+    """The descriptor under ``sys.stdout`` or ``sys.stderr``: once its reader has gone (``|
+    head -1``), the rest goes to ``os.devnull`` instead of raising :class:`BrokenPipeError`, and
+    the command runs to its end. A warning written during a command's clean-up would otherwise
+    end it there: ``negdamp record 2>&1 | head -1`` never closed its recording (no footer, no
+    JSON summary) and hung at exit on its writer's thread; a result printed to a closed pipe
+    skipped whatever came after it. The descriptors in ``also`` (1, when it points at stderr) go
+    to ``os.devnull`` with it, so Zenoh's Rust log and child processes stop writing there too. A
+    process whose stderr reader has gone writes nothing more to stderr, tracebacks included.
+
+    At the raw layer, under Python's own buffered text stream, so ``sys.stdout`` and
+    ``sys.stderr`` keep every attribute (``buffer``, ``line_buffering``, ``reconfigure``, …)."""
+
+    def __init__(self, fd: int, *, closefd: bool, also: tuple[int, ...] = ()) -> None:
+        super().__init__(fd, "w", closefd=closefd)
+        self._also = also
+
+    def write(self, b: ReadableBuffer) -> int:
+        try:
+            return super().write(b)
+        except BrokenPipeError:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            try:
+                for fd in (self.fileno(), *self._also):
+                    os.dup2(devnull, fd)
+            finally:
+                os.close(devnull)
+            return memoryview(b).nbytes
+
+
+def _text_over(raw: io.FileIO, like: TextIO) -> io.TextIOWrapper:
+    """A text stream over ``raw`` buffered and encoded as ``like`` is (``python -u``: none)."""
+    unbuffered = isinstance(getattr(like, "buffer", None), io.FileIO)
+    return io.TextIOWrapper(
+        raw if unbuffered else io.BufferedWriter(raw),
+        encoding=like.encoding,
+        errors=like.errors,
+        line_buffering=bool(getattr(like, "line_buffering", False)),
+        write_through=bool(getattr(like, "write_through", False)),
+    )
+
+
 def _stdout_for_python_only() -> bool:
     """Give Python's ``sys.stdout`` a descriptor of its own and point descriptor 1 at stderr.
 
     Zenoh's log (``--log-level``) is written by its Rust side to descriptor 1, which would mix
     it into what a command prints as its result (``negdamp command``'s confirmation, ``config
     show``'s TOML); the project's promise is that logs go to stderr. What Python prints still
-    goes to the real stdout, buffered as before; a child process that inherits descriptor 1
-    writes to stderr (every child the commands start has its output redirected anyway).
-    Returns whether descriptor 1 now points at stderr."""
+    goes to the real stdout, buffered as before (and :class:`_OutlivesItsReader`); a child
+    process that inherits descriptor 1 writes to stderr (every child the commands start has its
+    output redirected anyway). Returns whether descriptor 1 now points at stderr."""
     out = sys.stdout
     try:
         fd = out.fileno()
@@ -94,101 +138,58 @@ def _stdout_for_python_only() -> bool:
     if fd != 1:
         return False
     out.flush()
-    raw = io.FileIO(os.dup(1), "w")
-    unbuffered = isinstance(getattr(out, "buffer", None), io.FileIO)  # python -u
-    buffered = raw if unbuffered else io.BufferedWriter(raw)
-    sys.stdout = io.TextIOWrapper(
-        buffered,
-        encoding=out.encoding,
-        errors=out.errors,
-        line_buffering=bool(out.line_buffering),
-        write_through=bool(getattr(out, "write_through", False)),
-    )
+    sys.stdout = _text_over(_OutlivesItsReader(os.dup(1), closefd=True), out)
     os.dup2(2, 1)
     return True
 
 
-class _StderrThatOutlivesItsReader(io.TextIOBase):
-    """``sys.stderr`` that, once its reader has gone (``2>&1 | head -1``), sends the rest
-    nowhere instead of raising :class:`BrokenPipeError`. A progress line or a warning written
-    during a command's clean-up would otherwise end it there: ``negdamp record`` then never
-    closed its recording (no footer, the JSON summary never written) and hung at exit on its
-    writer's thread. Descriptors 2, and 1 when it points at stderr, go to ``os.devnull``, so
-    Zenoh's Rust log and child processes stop writing to the closed pipe too."""
-
-    def __init__(self, inner: io.TextIOBase, also_fd1: bool) -> None:
-        self._inner = inner
-        self._also_fd1 = also_fd1
-
-    def write(self, s: str) -> int:
-        try:
-            return self._inner.write(s)
-        except BrokenPipeError:
-            self._gone()
-            return len(s)
-
-    def flush(self) -> None:
-        try:
-            self._inner.flush()
-        except BrokenPipeError:
-            self._gone()
-
-    def _gone(self) -> None:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        try:
-            os.dup2(devnull, self._inner.fileno())
-            if self._also_fd1:
-                os.dup2(devnull, 1)
-        finally:
-            os.close(devnull)
-        with contextlib.suppress(OSError):
-            self._inner.flush()  # what was left in its buffer: to devnull now
-
-    def fileno(self) -> int:
-        return self._inner.fileno()
-
-    def isatty(self) -> bool:
-        return self._inner.isatty()
-
-    def writable(self) -> bool:
-        return True
-
-    @property
-    def encoding(self) -> str:  # type: ignore[override]
-        return str(self._inner.encoding)
-
-    @property
-    def errors(self) -> str | None:  # type: ignore[override]
-        return self._inner.errors
-
-
-def _stderr_outlives_its_reader(also_fd1: bool) -> None:
-    """Wrap ``sys.stderr`` (a real file only) in :class:`_StderrThatOutlivesItsReader`."""
+def _stderr_outlives_its_reader(fd1_is_stderr: bool) -> TextIO | None:
+    """Put :class:`_OutlivesItsReader` under a new ``sys.stderr`` (when it is descriptor 2);
+    returns the stream it replaced, or None."""
     err = sys.stderr
     try:
-        err.fileno()
-    except (AttributeError, OSError, ValueError):  # not a real file (embedded, captured)
-        return
-    sys.stderr = _StderrThatOutlivesItsReader(cast(io.TextIOBase, err), also_fd1)
+        if err.fileno() != 2:  # not the process's stderr (embedded, captured)
+            return None
+        err.flush()
+    except (AttributeError, OSError, ValueError):
+        return None
+    also = (1,) if fd1_is_stderr else ()
+    sys.stderr = _text_over(_OutlivesItsReader(2, closefd=False, also=also), err)
+    return err
+
+
+def _stdout_to_devnull() -> None:
+    """The reader of stdout went away (``| head``): what is left goes nowhere, as a shell tool's
+    would (https://docs.python.org/3/library/signal.html#note-on-sigpipe)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    finally:
+        os.close(devnull)
 
 
 def _run(name: str, module: Subcommand, ns: argparse.Namespace) -> int:
     """The subcommand, its clean errors and exit codes."""
-    _stderr_outlives_its_reader(also_fd1=_stdout_for_python_only())
+    replaced = _stderr_outlives_its_reader(fd1_is_stderr=_stdout_for_python_only())
     try:
-        return module.run(ns)
+        rc = module.run(ns)
     except NegdampError as exc:
         print(f"negdamp {name}: error: {exc}", file=sys.stderr)
-        return 2
+        rc = 2
     except KeyboardInterrupt:
         print(f"negdamp {name}: interrupted", file=sys.stderr)
-        return 130
+        rc = 130
     except BrokenPipeError:
-        # The reader went away (`| head`): what is left goes nowhere, as a shell tool's would
-        # (https://docs.python.org/3/library/signal.html#note-on-sigpipe).
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        return 0
+        _stdout_to_devnull()
+        rc = 0
+    try:  # what is still buffered for a reader that has gone must not turn the exit into 120
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _stdout_to_devnull()
+    if replaced is not None:
+        sys.stderr.flush()
+        sys.stderr = replaced
+    return rc
 
 
 if __name__ == "__main__":

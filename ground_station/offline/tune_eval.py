@@ -195,9 +195,12 @@ MIN_SEGMENT_S = 10.0
 
 
 def random_course(seed: int, seconds: float) -> CourseConfig:
-    """Walking terrains in random order (never the same twice in a row), 20–45 s each, the last
-    cut to end at ``seconds`` exactly: a remainder under ``MIN_SEGMENT_S`` lengthens the segment
-    before it instead (so a course is never longer than asked)."""
+    """Walking terrains in random order (never the same twice in a row), 20–45 s each, ending at
+    ``seconds`` exactly: the last is cut to what is left, and a remainder under
+    ``MIN_SEGMENT_S`` lengthens the segment before it instead (so one segment may run 10–20 s,
+    or up to 55 s, and a course is never longer than asked)."""
+    if not seconds >= MIN_SEGMENT_S:
+        raise ValueError(f"a random course of {seconds} s is shorter than {MIN_SEGMENT_S:g} s")
     rng = np.random.default_rng(seed)
     segs: list[Segment] = []
     total = 0.0
@@ -205,8 +208,7 @@ def random_course(seed: int, seconds: float) -> CourseConfig:
     while seconds - total > 1e-9:
         left = seconds - total
         if segs and left < MIN_SEGMENT_S:
-            last = segs[-1]
-            segs[-1] = Segment(terrain=last.terrain, duration_s=last.duration_s + left)
+            segs[-1] = msgspec.structs.replace(segs[-1], duration_s=segs[-1].duration_s + left)
             break
         choices = [t for t in WALKING if t is not prev]
         terr = choices[int(rng.integers(len(choices)))]

@@ -30,10 +30,12 @@ UNKNOWN_KEY = "unknown_key"
 TOO_MANY_KEYS = "too_many_keys"
 """The reason of a message that decodes, on a key beyond the recorder's :data:`MAX_CHANNELS`."""
 MAX_CHANNELS = 4096
-"""Channels a recording opens at most, one per key (a lab of 256 devices uses ~1 500): beyond
-them a peer inventing device ids (a network without access control) would grow the file's
-channel table and the writer's memory without bound; their messages are quarantined instead,
-kept whole."""
+"""Channels a recording opens at most, one per key, the quarantine's apart (a lab of 256 devices
+uses ~1 500): beyond them a peer inventing device ids (a network without access control) would
+grow the file's channel table, the writer's memory and the recorder's per-key state without
+bound. Their messages are quarantined instead (up to :data:`MAX_KEPT_BYTES` each, as any), with
+no state kept for their keys. First come, first served: on a network without access control, a
+peer can take the channels before a real device joins."""
 MAX_KEPT_BYTES = 64 * 1024
 """Raw bytes kept per quarantined message: enough to see what was sent, while a peer flooding
 megabyte payloads cannot fill the disk a megabyte at a time (``size`` keeps the real length)."""

@@ -103,6 +103,8 @@ class McapSink:
         self._w.add_metadata("session", metadata)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        """One channel per key (the quarantine's apart)."""
+        self._quarantine: int | None = None
         self.max_channels = quarantine.MAX_CHANNELS
         self.messages = 0
         self.quarantined = quarantine.Skipped()
@@ -130,16 +132,22 @@ class McapSink:
         return ch
 
     def _quarantine_channel(self) -> int:
-        ch = self._channels.get(quarantine.TOPIC)
-        if ch is None:
+        """The quarantine's channel, opened on first use whatever :attr:`max_channels` says."""
+        if self._quarantine is None:
             sid = self._w.register_schema(
                 name=quarantine.SCHEMA_NAME, encoding="jsonschema", data=quarantine.schema_json()
             )
-            ch = self._w.register_channel(
+            self._quarantine = self._w.register_channel(
                 topic=quarantine.TOPIC, message_encoding="json", schema_id=sid
             )
-            self._channels[quarantine.TOPIC] = ch
-        return ch
+        return self._quarantine
+
+    def no_room_for(self, key: str) -> tuple[str, str] | None:
+        """The quarantine verdict for a message that decodes on ``key`` when ``key`` has no
+        channel and the recording has :attr:`max_channels` already; None while there is room."""
+        if key in self._channels or len(self._channels) < self.max_channels:
+            return None
+        return (quarantine.TOO_MANY_KEYS, f"the recording has its {self.max_channels} channels")
 
     def write(
         self,
@@ -154,11 +162,8 @@ class McapSink:
         caller's ``quarantine.verdict`` of it, if it has one. True if it went to its own
         channel."""
         bad = quarantine.verdict(key, payload) if isinstance(verdict, Unchecked) else verdict
-        if bad is None and key not in self._channels and len(self._channels) >= self.max_channels:
-            bad = (
-                quarantine.TOO_MANY_KEYS,
-                f"the recording has its {self.max_channels} channels already",
-            )
+        if bad is None:
+            bad = self.no_room_for(key)
         if bad is None:
             kind = protocol.kind_of(key)
             assert kind is not None  # verdict() decoded it with this kind's codec
@@ -351,6 +356,8 @@ class Recorder:
         payload = sample.payload.to_bytes()
         key = str(sample.key_expr)
         msg, bad = quarantine.check(key, payload)
+        if bad is None:  # a key beyond the file's channels: quarantined, no state kept for it
+            bad = self.sink.no_room_for(key)
         if bad is None and key.endswith("/telemetry") and key not in self._joined:
             self._hold(key, received_ns, payload, msg)
             return

@@ -475,9 +475,11 @@ def test_a_fleet_s_links_share_one_publisher_and_each_close_flushes_its_own(
 
 
 def _counted(link: ZenohLink) -> int:
+    """Samples the link has taken: queued, set aside as junk, or counted."""
     return (
         len(link.commands)
         + len(link.priority)
+        + len(link._junk)
         + link.overflow
         + link.too_large
         + sum(link.rejected.values())
@@ -561,13 +563,14 @@ def test_junk_or_forged_stops_behind_a_stop_never_push_it_out(
     assert popped == 201
 
 
-def test_junk_ahead_of_a_stop_is_set_aside_and_counted_within_its_bound(
+def test_junk_ahead_of_a_stop_never_stops_the_drain_and_is_all_counted(
     zlink: tuple[zenoh.Session, ZenohLink], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The drain sets junk mode payloads aside and counts their reasons after: at most
-    JUNK_QUEUE of them (10 here) a drain, then it takes no more modes that drain, so a stop
-    behind 30 junk comes in the fourth drain, none of the junk dropped and every one counted by
-    its reason."""
+    """A stop behind 30 junk mode payloads, in a loop with no slack left (the clock is past the
+    bound): the drain takes its floor of CLOCK_EVERY, sets JUNK_QUEUE of the junk aside (10 here)
+    and counts the rest's reasons on the spot, so the stop is queued in this very drain; of the
+    set-aside junk SORT_FLOOR are counted that drain, and settle() counts the others. Each is
+    counted once, by its reason; nothing dropped."""
     monkeypatch.setattr(link_module, "JUNK_QUEUE", 10)
     session, link = zlink
     for i in range(30):
@@ -575,12 +578,12 @@ def test_junk_ahead_of_a_stop_is_set_aside_and_counted_within_its_bound(
         session.put(keys.cmd_mode("t1"), junk)
     stop = mode_cmd(1, "stop")[1]
     session.put(keys.cmd_mode("t1"), stop)
-    for _ in range(3):
-        link.drain(1.0, lambda: 0.0)
-        assert not link.priority
-    assert link.rejected == {"schema": 20, "malformed": 10}
-    link.drain(1.0, lambda: 0.0)
+    link.drain(1.0, lambda: 2.0)
     assert list(link.priority) == [stop]
+    assert sum(link.rejected.values()) == 20 + link_module.SORT_FLOOR
+    assert _counted(link) == 31
+    link.settle()
+    assert link.rejected == {"schema": 20, "malformed": 10}
     assert link.overflow == link.too_large == 0
 
 

@@ -8,6 +8,7 @@ import math
 
 import pytest
 
+from ground_station.cli import sim as sim_cli
 from ground_station.offline import experiments
 from ground_station.offline.experiments import SweepPoint, best_of_curve
 from ground_station.offline.tune_eval import MIN_SEGMENT_S, random_course
@@ -178,3 +179,9 @@ def test_a_random_course_is_as_long_as_asked(seconds: float) -> None:
         assert sum(s.duration_s for s in segs) == pytest.approx(seconds, abs=1e-6)
         assert all(s.duration_s >= MIN_SEGMENT_S - 1e-9 for s in segs), segs
         assert all(a.terrain is not b.terrain for a, b in itertools.pairwise(segs))
+
+
+def test_a_random_course_refuses_to_be_shorter_than_a_segment() -> None:
+    with pytest.raises(ValueError, match="shorter than 10 s"):
+        random_course(0, 9.9)
+    assert sim_cli._MIN_COURSE_S == MIN_SEGMENT_S  # the CLI's own (kept there for a fast --help)

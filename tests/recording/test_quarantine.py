@@ -238,15 +238,15 @@ def test_the_sink_quarantines_what_does_not_decode(tmp_path: Path) -> None:
 
 
 def test_keys_beyond_the_channel_limit_are_kept_in_quarantine(tmp_path: Path) -> None:
-    """A peer inventing device ids gets a channel per key up to the sink's limit (3 here);
-    messages on further keys, though they decode, are kept whole in the quarantine channel
-    (always opened), and keys that have a channel keep it."""
+    """A peer inventing device ids gets a channel per key up to the sink's limit (3 here, the
+    quarantine's own apart, whenever it opened); messages on further keys, though they decode,
+    go to the quarantine channel, whole (they are small), and keys that have a channel keep it."""
     path = tmp_path / "s.mcap"
     sink = McapSink(path, {})
     sink.max_channels = 3
     cmd = protocol.BETA_COMMAND.encode(protocol.BetaCommand(seq=1, t_mono_s=1.0, epoch=1, beta=1.5))
-    written = [sink.write(f"negdamp/exo{i}/cmd/beta", cmd, i + 1, 0) for i in range(5)]
-    assert not sink.write("negdamp/exo0/status", b"junk", 6, 0)
+    assert not sink.write("negdamp/exo0/status", b"junk", 1, 0)  # the quarantine: not counted
+    written = [sink.write(f"negdamp/exo{i}/cmd/beta", cmd, i + 2, 0) for i in range(5)]
     written.append(sink.write("negdamp/exo0/cmd/beta", cmd, 7, 0))
     sink.close()
     assert written == [True, True, True, False, False, True]
@@ -262,7 +262,7 @@ def test_keys_beyond_the_channel_limit_are_kept_in_quarantine(tmp_path: Path) ->
             for _, ch, m in make_reader(f).iter_messages()
             if ch.topic == quarantine.TOPIC
         ]
-    assert [base64.b64decode(q.data_b64) for q in kept[:2]] == [cmd] * 2  # kept whole
+    assert [base64.b64decode(q.data_b64) for q in kept] == [b"junk", cmd, cmd]  # kept whole
 
 
 def test_the_publish_time_read_from_the_decoded_message_is_the_byte_scan_s() -> None:

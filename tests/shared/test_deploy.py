@@ -628,6 +628,7 @@ def test_the_lab_keeps_its_safety_and_recovery_promises(
                 assert 10_000 <= _junk_counted(after) - _junk_counted(before) <= 10_005, after
                 t_cmd = time.monotonic()
                 seq += 1
+                # As the stop was sent: blocking, never dropped by congestion after the flood.
                 o.session.put(
                     keys.cmd_mode("exo1"),
                     protocol.MODE_COMMAND.encode(
@@ -635,10 +636,14 @@ def test_the_lab_keeps_its_safety_and_recovery_promises(
                             seq=seq, t_mono_s=1.0, epoch=epoch, mode=protocol.Mode.ADAPTIVE
                         )
                     ),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    priority=zenoh.Priority.REAL_TIME,
                 )
                 wait_for("exo1 assisting again", partial(_assisting_since, o, t_cmd), 20.0)
             median = statistics.median(other)
-            assert median <= 0.020, f"stop applied a median {1e3 * median:.1f} ms late: {other}"
+            each = ", ".join(f"{1e3 * x:.1f}" for x in other)
+            print(f"lab: from another session, median {1e3 * median:.1f} ms of {each}")
+            assert median <= 0.020, f"stop applied a median {1e3 * median:.1f} ms late: {each}"
             token.undeclare()
             # … and the station's own commands are still applied after the floods.
             t_cmd = time.monotonic()

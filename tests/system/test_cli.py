@@ -370,6 +370,60 @@ def test_record_whose_stderr_reader_has_gone_still_finishes_its_recording(
     assert out.read_bytes().endswith(b"\x89MCAP0\r\n")  # finished: footer and closing magic
 
 
+_GONE_READER = """
+import argparse, sys, time, types
+from pathlib import Path
+from shared import cli
+
+go, done = Path(sys.argv[1]), Path(sys.argv[2])
+
+def run(args):
+    print("first line", file=sys.stderr, flush=True)
+    while not go.exists():  # the reader has closed its end
+        time.sleep(0.01)
+    for i in range(2000):  # more than a pipe holds, to a reader that has gone
+        print(f"result {i}")
+        print(f"progress {i}", file=sys.stderr)
+    sys.stdout.buffer.write(b"bytes too\\n")
+    sys.stderr.buffer.write(b"bytes too\\n")
+    sys.stdout.flush()
+    done.write_text("ran")  # to its end: what a command does after its output (a JSON file)
+    return 0
+
+module = types.SimpleNamespace(add_arguments=lambda p: None, run=run)
+sys.exit(cli._run("fake", module, argparse.Namespace()))
+"""
+
+
+@pytest.mark.parametrize("unbuffered", ["1", ""])
+def test_a_command_whose_reader_has_gone_runs_to_its_end_and_exits_0(
+    tmp_path: Path, unbuffered: str
+) -> None:
+    """``negdamp … 2>&1 | head -1``: stdout and stderr are one pipe, whose reader leaves after
+    the first line. The command still runs to its end (what it writes after its output
+    included), writes through every attribute of ``sys.stdout`` and ``sys.stderr``
+    (``buffer``), and exits 0 (not 1, or 120 for a failed flush at exit), buffered or not."""
+    go, done = tmp_path / "go", tmp_path / "done"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    if unbuffered:
+        env["PYTHONUNBUFFERED"] = unbuffered
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _GONE_READER, str(go), str(done)],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline() == b"first line\n"
+        proc.stdout.close()
+        go.touch()
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert done.read_text() == "ran"
+
+
 def test_ground_warns_when_no_peer_is_there(tmp_path: Path) -> None:
     """``ground`` pointed where nothing runs waited in silence (issue #17); now a named warning
     within 5 s (the run is 4.5 s long)."""
