@@ -106,6 +106,21 @@ def init_logging(level: str) -> None:
     zenoh.init_log_from_env_or(level)
 
 
+def isolated_session() -> zenoh.Session:
+    """A session that talks to nobody (a peer with no endpoint, no scouting): a put on it reaches
+    its own subscribers before ``put`` returns. For measuring and testing one process's Zenoh
+    path (``negdamp bench --only drain``, tests/device)."""
+    zc = zenoh.Config()
+    for key, value in {
+        "mode": '"peer"',
+        "scouting/multicast/enabled": "false",
+        "listen/endpoints": "[]",
+        "transport/shared_memory/enabled": "false",
+    }.items():
+        zc.insert_json5(key, value)
+    return zenoh.open(zc)
+
+
 def open_session(cfg: ZenohConfig) -> zenoh.Session:
     """Open the session or raise :class:`NegdampError` saying which endpoint failed."""
     try:

@@ -14,6 +14,7 @@ from device.link import ZenohLink
 from device.runtime import RECEIVE_PER_TICK
 from ground_station.bench.common import BenchResult, result
 from shared import keys, protocol
+from shared.transport import isolated_session
 
 _DEVICE = "bench-drain"
 
@@ -22,15 +23,7 @@ _DEVICE = "bench-drain"
 def _link() -> Iterator[tuple[zenoh.Publisher, ZenohLink]]:
     """A link on a session that talks to nobody (a put reaches its channel before ``put``
     returns), and a publisher on its mode key."""
-    cfg = zenoh.Config()
-    for key, value in {
-        "mode": '"peer"',
-        "scouting/multicast/enabled": "false",
-        "listen/endpoints": "[]",
-        "transport/shared_memory/enabled": "false",
-    }.items():
-        cfg.insert_json5(key, value)
-    session = zenoh.open(cfg)
+    session = isolated_session()
     link = ZenohLink(session, _DEVICE, queue_size=8, config_reply=lambda: b"{}")
     pub = session.declare_publisher(keys.cmd_mode(_DEVICE))
     try:

@@ -32,6 +32,7 @@ from ground_station.bench import samples
 from shared import keys, protocol
 from shared.config import DeviceConfig, SubjectConfig, default_course
 from shared.protocol import DeviceFlag, DeviceState
+from shared.transport import isolated_session
 
 DT = 0.002
 SUBJECT = SubjectConfig(subject_id="t", height_m=1.73, mass_kg=65.8)
@@ -420,15 +421,7 @@ def test_warming_the_control_law_changes_nothing(monkeypatch: pytest.MonkeyPatch
 def zlink() -> Iterator[tuple[zenoh.Session, ZenohLink]]:
     """A real ZenohLink on a session that talks to nobody: a put on the same session reaches its
     subscribers' channels before ``put`` returns (local delivery)."""
-    cfg = zenoh.Config()
-    for key, value in {
-        "mode": '"peer"',
-        "scouting/multicast/enabled": "false",
-        "listen/endpoints": "[]",
-        "transport/shared_memory/enabled": "false",
-    }.items():
-        cfg.insert_json5(key, value)
-    session = zenoh.open(cfg)
+    session = isolated_session()
     link = ZenohLink(session, "t1", queue_size=8, config_reply=lambda: b"{}")
     try:
         yield session, link
