@@ -41,6 +41,12 @@ receive wait for the loop's next drain (a few hundred thousand samples a second)
 backpressure toward the sender, whose own congestion control decides what it sends. Large enough
 that a flood of 10 000 never fills the β channel, so a stop behind it in the socket is not held up
 by β junk (docs/reliability.md)."""
+MAX_STATIONS = 64
+"""Live station tokens a device follows at most (a lab has a station or a few, and an operator's
+``negdamp command`` for a moment). Each token's arrival rebuilds the set of live sessions on
+Zenoh's thread, under the interpreter lock the loop needs: 3 000 tokens declared by a peer on a
+network without access control took 0.6 s of it (quadratic), 10 000 would take seconds. Beyond
+the limit a token is counted, logged and ignored (its commands are stale)."""
 JUNK_QUEUE = 4096
 """Mode payloads that did not decode held until their reason is counted (at most 16 MB a link, at
 the largest payload a command may have): room for a burst, so that the drain reaches a stop
@@ -155,7 +161,10 @@ class ZenohLink:
         """Mode payloads that do not decode, waiting for their reason to be counted; at most
         ``JUNK_QUEUE``."""
         self._stations: dict[str, int | None] = {}
-        """Live station tokens: key → the session's epoch (None: not a session key)."""
+        """Live station tokens: key → the session's epoch (None: not a session key); at most
+        ``MAX_STATIONS``."""
+        self.stations_refused = 0
+        """Station tokens not followed because ``MAX_STATIONS`` were already."""
         self.station_epochs: frozenset[int] = frozenset()
         """Epochs of the live ground-station sessions, replaced whole by the liveliness callback
         (the loop reads it; a frozenset swap is atomic)."""
@@ -307,6 +316,18 @@ class ZenohLink:
     def _on_station(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         if sample.kind == zenoh.SampleKind.PUT:
+            if key not in self._stations and len(self._stations) >= MAX_STATIONS:
+                self.stations_refused += 1
+                if self.stations_refused == 1 or not self.stations_refused % 1000:
+                    log.warning(
+                        "%d station tokens refused: %d are followed already (%s); a peer "
+                        "declaring station tokens without end? Commands of stations beyond them "
+                        "are stale",
+                        self.stations_refused,
+                        MAX_STATIONS,
+                        key,
+                    )
+                return
             session = keys.station_session(key)
             self._stations[key] = None if session is None else session[1]
         else:

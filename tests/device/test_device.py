@@ -33,6 +33,7 @@ from shared import keys, protocol
 from shared.config import DeviceConfig, SubjectConfig, default_course
 from shared.protocol import DeviceFlag, DeviceState
 from shared.transport import isolated_session
+from tests.helpers.system import wait_for
 
 DT = 0.002
 SUBJECT = SubjectConfig(subject_id="t", height_m=1.73, mass_kg=65.8)
@@ -578,6 +579,28 @@ def test_junk_ahead_of_a_stop_never_stops_the_drain_and_is_all_counted(
     link.settle()
     assert link.rejected == {"schema": 20, "malformed": 10}
     assert link.overflow == link.too_large == 0
+
+
+def test_a_flood_of_station_tokens_is_followed_only_up_to_its_limit(
+    zlink: tuple[zenoh.Session, ZenohLink], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A peer declaring station tokens without end: the device follows MAX_STATIONS of them (5
+    here), counts the rest, and a token that goes frees its place for the next."""
+    monkeypatch.setattr(link_module, "MAX_STATIONS", 5)
+    session, link = zlink
+    tokens = [
+        session.liveliness().declare_token(keys.station_alive(f"st{i}", i + 1)) for i in range(8)
+    ]
+    wait_for("the tokens", lambda: link.stations_refused == 3, 10.0)
+    assert link.station_epochs == frozenset(range(1, 6))
+    assert link.station_alive is True
+    tokens[0].undeclare()
+    wait_for("a place freed", lambda: 1 not in link.station_epochs, 10.0)
+    late = session.liveliness().declare_token(keys.station_alive("late", 99))
+    wait_for("the next followed", lambda: 99 in link.station_epochs, 10.0)
+    assert len(link.station_epochs) == 5
+    for t in [*tokens[1:], late]:
+        t.undeclare()
 
 
 def test_the_drain_keeps_to_its_time_bound(zlink: tuple[zenoh.Session, ZenohLink]) -> None:
