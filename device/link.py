@@ -18,6 +18,7 @@ import contextlib
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -41,6 +42,12 @@ receive wait for the loop's next drain (a few hundred thousand samples a second)
 backpressure toward the sender, whose own congestion control decides what it sends. Large enough
 that a flood of 10 000 never fills the β channel, so a stop behind it in the socket is not held up
 by β junk (docs/reliability.md)."""
+CONFIG_REPLIES_PER_S = 20
+CONFIG_REPLIES_BURST = 20
+"""Configuration queries the device answers (a token bucket: this many a second, this many at
+once). A station asks when it meets the device; each answer takes ~20 µs on Zenoh's thread,
+under the interpreter lock the loop needs, so a flood of queries from a peer on a network
+without access control (50 000 a second would take all of it) is left unanswered beyond."""
 MAX_STATIONS = 64
 """Live station tokens a device follows at most (a lab has a station or a few, and an operator's
 ``negdamp command`` for a moment). Each token's arrival rebuilds the set of live sessions on
@@ -141,6 +148,7 @@ class ZenohLink:
         queue_size: int,
         config_reply: Callable[[], bytes],
         publisher: Publisher | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.session = session
         self.device_id = device_id
@@ -201,6 +209,11 @@ class ZenohLink:
         )
         self._token = session.liveliness().declare_token(keys.device_alive(device_id))
         self._config_reply = config_reply
+        self._clock = clock
+        """For the rate of configuration replies (a fake clock in tests)."""
+        self._reply_budget, self._reply_t = float(CONFIG_REPLIES_BURST), clock()
+        self.queries_refused = 0
+        """Configuration queries left unanswered beyond ``CONFIG_REPLIES_PER_S``."""
         self._queryable = session.declare_queryable(keys.config(device_id), self._on_query)
         self._own_publisher = publisher is None
         self._publisher = Publisher(queue_size) if publisher is None else publisher
@@ -339,6 +352,22 @@ class ZenohLink:
             self.station_alive = False
 
     def _on_query(self, query: zenoh.Query) -> None:
+        now = self._clock()
+        self._reply_budget = min(
+            float(CONFIG_REPLIES_BURST),
+            self._reply_budget + (now - self._reply_t) * CONFIG_REPLIES_PER_S,
+        )
+        self._reply_t = now
+        if self._reply_budget < 1.0:  # a flood: unanswered (the querier times out), counted
+            self.queries_refused += 1
+            if self.queries_refused == 1 or not self.queries_refused % 10_000:
+                log.warning(
+                    "%d configuration queries left unanswered: more than %d a second",
+                    self.queries_refused,
+                    CONFIG_REPLIES_PER_S,
+                )
+            return
+        self._reply_budget -= 1.0
         query.reply(query.key_expr, self._config_reply())
 
     # --- what the loop calls -------------------------------------------------------------------

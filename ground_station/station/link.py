@@ -124,7 +124,11 @@ class Station:
         """Messages whose handling raised (:meth:`_handle`): dropped, counted, logged."""
         self.unrecovered: dict[str, int] = {}
         """Telemetry batches Zenoh could not recover (beyond the device's cache), per device."""
-        self._asked: set[str] = set()
+        self._clock = clock
+        self._asked: dict[str, float] = {}
+        """Devices whose configuration was asked for: when, last."""
+        self._answered: set[str] = set()
+        """Devices whose configuration has come."""
         self._heads: collections.deque[zenoh.Sample] = collections.deque()
         """Samples of the devices' cached heads, appended by Zenoh's threads, drained by
         :meth:`poll`."""
@@ -229,10 +233,16 @@ class Station:
         return dev if dev is not None and self.core.wants(dev) else None
 
     def _seen(self, device_id: str) -> None:
-        """A device appeared: ask for its configuration (its loop rate), once."""
-        if device_id in self._asked:
+        """A device appeared: ask for its configuration (its loop rate); again every
+        ``CONFIG_TIMEOUT_S`` until it has come (a device flooded with queries answers only so
+        many a second)."""
+        if device_id in self._answered:
             return
-        self._asked.add(device_id)
+        now = self._clock()
+        last = self._asked.get(device_id)
+        if last is not None and now - last < CONFIG_TIMEOUT_S:
+            return
+        self._asked[device_id] = now
 
         def reply(r: zenoh.Reply) -> None:  # a Zenoh thread: append only
             if r.ok is not None:
@@ -241,6 +251,7 @@ class Station:
         self.session.get(keys.config(device_id), reply, timeout=CONFIG_TIMEOUT_S)
 
     def on_config(self, device_id: str, payload: bytes) -> None:
+        self._answered.add(device_id)
         try:
             reply = msgspec.json.decode(payload, type=_ConfigReply)
         except (msgspec.ValidationError, msgspec.DecodeError) as exc:

@@ -603,6 +603,33 @@ def test_a_flood_of_station_tokens_is_followed_only_up_to_its_limit(
         t.undeclare()
 
 
+def test_a_flood_of_configuration_queries_is_answered_only_up_to_its_rate(
+    zlink: tuple[zenoh.Session, ZenohLink],
+) -> None:
+    """50 configuration queries at once: the device answers its burst (CONFIG_REPLIES_BURST),
+    leaves the rest unanswered and counts them; the budget comes back with (simulated) time."""
+    session, _ = zlink
+    clock = FakeClock(100.0)
+    link = ZenohLink(session, "t2", queue_size=8, config_reply=lambda: b"{}", clock=clock.now)
+    try:
+        _count_answers(session, link, clock)
+    finally:
+        link.close()
+
+
+def _count_answers(session: zenoh.Session, link: ZenohLink, clock: FakeClock) -> None:
+    pending = [session.get(keys.config("t2"), timeout=2.0) for _ in range(50)]
+    answered = sum(1 for handler in pending for reply in handler if reply.ok is not None)
+    assert answered == link_module.CONFIG_REPLIES_BURST
+    assert link.queries_refused == 50 - link_module.CONFIG_REPLIES_BURST
+    clock.advance(2.5 / link_module.CONFIG_REPLIES_PER_S)  # two and a half answers of time
+    again = [
+        r for _ in range(3) for r in session.get(keys.config("t2"), timeout=2.0) if r.ok is not None
+    ]
+    assert len(again) == 2
+    assert link.queries_refused == 50 - link_module.CONFIG_REPLIES_BURST + 1
+
+
 def test_the_drain_keeps_to_its_time_bound(zlink: tuple[zenoh.Session, ZenohLink]) -> None:
     """The drain takes a channel's first CLOCK_EVERY samples, then reads the clock every
     CLOCK_EVERY and stops once it reaches ``until`` (the loop's margin before the next

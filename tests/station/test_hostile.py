@@ -18,7 +18,7 @@ import zenoh
 from ground_station.bench import samples
 from ground_station.recording.quarantine import MAX_TALLIED, OTHER_KEYS, Skipped
 from ground_station.station.core import LoopRate
-from ground_station.station.link import Station
+from ground_station.station.link import CONFIG_TIMEOUT_S, Station
 from shared import keys, protocol
 from shared.config import StationConfig, TunerConfig, ZenohConfig
 from shared.errors import NegdampError
@@ -264,3 +264,43 @@ def test_tuner_settings_a_study_would_refuse_are_refused_when_read() -> None:
         msgspec.convert({"strategy": "fixed", "beta_max": 2.0}, TunerConfig)  # fixed_beta 2.3
     # A fixed β outside the bounds matters only to the fixed strategy.
     assert msgspec.convert({"beta_max": 2.0}, TunerConfig).fixed_beta == 2.3
+
+
+def test_a_device_s_configuration_is_asked_for_again_until_it_comes(station: Station) -> None:
+    """A device flooded with queries answers only so many a second (device/link.py): a station
+    whose first question went unanswered asks again every CONFIG_TIMEOUT_S (on its clock) until
+    the configuration comes, then no more."""
+    asked: list[int] = []
+    answer = {"now": False}
+    config = msgspec.json.encode({"device": {"controller": {"loop_hz": 500.0}}})
+
+    def on_query(query: zenoh.Query) -> None:
+        asked.append(1)
+        if answer["now"]:
+            query.reply(query.key_expr, config)
+
+    queryable = station.session.declare_queryable(keys.config("exo9"), on_query)
+    clock = station._clock
+    assert isinstance(clock, Clock)
+    try:
+        key = keys.telemetry("exo9")
+        for seq in range(1, 4):  # three batches at once: one question
+            station._handle(
+                station.on_telemetry, _Sample(key, _Payload(protocol.TELEMETRY.encode(batch(seq))))
+            )
+        wait_for("the first question", lambda: len(asked) == 1, 10.0)
+        clock.t += CONFIG_TIMEOUT_S
+        answer["now"] = True
+        station._handle(
+            station.on_telemetry, _Sample(key, _Payload(protocol.TELEMETRY.encode(batch(4))))
+        )
+        wait_for("the second question", lambda: len(asked) == 2, 10.0)
+        second = station._asked["exo9"]
+        wait_for("the answer", lambda: station.poll() >= 0 and "exo9" in station._answered, 10.0)
+        clock.t += 2 * CONFIG_TIMEOUT_S
+        station._handle(
+            station.on_telemetry, _Sample(key, _Payload(protocol.TELEMETRY.encode(batch(5))))
+        )
+        assert station._asked["exo9"] == second  # not asked again (set before the query goes)
+    finally:
+        queryable.undeclare()
