@@ -331,7 +331,7 @@ class ZenohLink:
         if sample.kind == zenoh.SampleKind.PUT:
             if key not in self._stations and len(self._stations) >= MAX_STATIONS:
                 self.stations_refused += 1
-                if self.stations_refused == 1 or not self.stations_refused % 1000:
+                if protocol.worth_logging(self.stations_refused, first=1):
                     log.warning(
                         "%d station tokens refused: %d are followed already (%s); a peer "
                         "declaring station tokens without end? Commands of stations beyond them "
@@ -360,7 +360,7 @@ class ZenohLink:
         self._reply_t = now
         if self._reply_budget < 1.0:  # a flood: unanswered (the querier times out), counted
             self.queries_refused += 1
-            if self.queries_refused == 1 or not self.queries_refused % 10_000:
+            if protocol.worth_logging(self.queries_refused, first=1, every=10_000):
                 log.warning(
                     "%d configuration queries left unanswered: more than %d a second",
                     self.queries_refused,

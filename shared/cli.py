@@ -100,13 +100,19 @@ class _OutlivesItsReader(io.FileIO):
         try:
             return super().write(b)
         except BrokenPipeError:
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            try:
-                for fd in (self.fileno(), *self._also):
-                    os.dup2(devnull, fd)
-            finally:
-                os.close(devnull)
+            _to_devnull(self.fileno(), *self._also)
             return memoryview(b).nbytes
+
+
+def _to_devnull(*fds: int) -> None:
+    """Point ``fds`` at ``os.devnull``: their reader went away, what is left goes nowhere, as a
+    shell tool's would (https://docs.python.org/3/library/signal.html#note-on-sigpipe)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd in fds:
+            os.dup2(devnull, fd)
+    finally:
+        os.close(devnull)
 
 
 def _text_over(raw: io.FileIO, like: TextIO) -> io.TextIOWrapper:
@@ -158,16 +164,6 @@ def _stderr_outlives_its_reader(fd1_is_stderr: bool) -> TextIO | None:
     return err
 
 
-def _stdout_to_devnull() -> None:
-    """The reader of stdout went away (``| head``): what is left goes nowhere, as a shell tool's
-    would (https://docs.python.org/3/library/signal.html#note-on-sigpipe)."""
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, sys.stdout.fileno())
-    finally:
-        os.close(devnull)
-
-
 def _run(name: str, module: Subcommand, ns: argparse.Namespace) -> int:
     """The subcommand, its clean errors and exit codes."""
     replaced = _stderr_outlives_its_reader(fd1_is_stderr=_stdout_for_python_only())
@@ -180,12 +176,12 @@ def _run(name: str, module: Subcommand, ns: argparse.Namespace) -> int:
         print(f"negdamp {name}: interrupted", file=sys.stderr)
         rc = 130
     except BrokenPipeError:
-        _stdout_to_devnull()
+        _to_devnull(sys.stdout.fileno())
         rc = 0
     try:  # what is still buffered for a reader that has gone must not turn the exit into 120
         sys.stdout.flush()
     except BrokenPipeError:
-        _stdout_to_devnull()
+        _to_devnull(sys.stdout.fileno())
     if replaced is not None:
         sys.stderr.flush()
         sys.stderr = replaced

@@ -266,6 +266,19 @@ class Rejected(Exception):  # noqa: N818 (a verdict, not an error of the receive
         self.detail = detail
 
 
+LOGGED_FIRST = 20
+"""Refusals of one kind logged one by one (:func:`worth_logging`)."""
+LOG_EVERY = 1000
+"""After those, one in this many is logged."""
+
+
+def worth_logging(n: int, first: int = LOGGED_FIRST, every: int = LOG_EVERY) -> bool:
+    """Log the ``n``-th refusal of a kind (a rejected message, an unknown device, a message that
+    raised, a peer's token or query beyond a bound): the first ``first``, then one in
+    ``every``. Every one is counted; a flood must not flood the log too."""
+    return n <= first or not n % every
+
+
 DECODE_ERRORS = (msgspec.ValidationError, msgspec.DecodeError, UnicodeDecodeError)
 """What :attr:`Codec.check` raises for a payload that is not the message."""
 

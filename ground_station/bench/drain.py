@@ -4,6 +4,7 @@ one in full as it is taken (what the drain did before 2026-12-25, docs/reliabili
 
 from __future__ import annotations
 
+import statistics
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -66,7 +67,7 @@ def bench_drain(repeats: int) -> BenchResult:
                     pass
             fulls.append((time.perf_counter() - t0) / n)
         assert link.rejected.get("schema", 0) == n * max(repeats, 5)  # every one counted
-    take, sort, full = (sorted(x)[len(x) // 2] * 1e6 for x in (takes, sorts, fulls))
+    take, sort, full = (statistics.median(x) * 1e6 for x in (takes, sorts, fulls))
     return result(
         f"mode drain in a junk flood (per sample; its reason counted after: {sort:.2f} µs)",
         take,

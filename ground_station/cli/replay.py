@@ -16,7 +16,7 @@ from ground_station.recording.quarantine import Skipped
 from ground_station.viewer import live
 from shared import argtypes as types
 from shared.config import DEFAULT_SUBJECT, ControllerConfig, SubjectConfig, ZenohConfig, load_toml
-from shared.errors import NegdampError
+from shared.errors import NegdampError, check_file
 from shared.transport import (
     add_zenoh_arguments,
     endpoints_of,
@@ -157,8 +157,7 @@ def run(args: argparse.Namespace) -> int:
         return _resimulate(args, path)
     if args.speed is not None and not args.speed >= 0:
         raise NegdampError(f"--speed must be ≥ 0, got {args.speed}")
-    if not path.is_file():
-        raise NegdampError(f"{path}: " + ("is a directory" if path.is_dir() else "no such file"))
+    check_file(path)
     if args.to == "rerun":
         return _to_rerun(args, path)
     from ground_station.output import write_json  # noqa: PLC0415

@@ -12,7 +12,7 @@ from mcap.writer import CompressionType, Writer
 
 from ground_station.recording.reader import CORRUPT
 from ground_station.recording.recorder import CHUNK_BYTES
-from shared.errors import NegdampError
+from shared.errors import NegdampError, check_file
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -20,8 +20,7 @@ MAGIC = b"\x89MCAP0\r\n"
 def _check_paths(src: Path, dst: Path) -> None:
     """Refuse what cannot be recovered before writing anything (issue #17: an empty file "kept
     0 messages", a 5-byte one raised struct.error, a missing output folder FileNotFoundError)."""
-    if not src.is_file():
-        raise NegdampError(f"{src}: " + ("is a directory" if src.is_dir() else "no such file"))
+    check_file(src)
     if src.resolve() == dst.resolve():
         raise NegdampError("recover writes a new file: -o must differ from the input")
     with src.open("rb") as f:

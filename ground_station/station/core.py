@@ -52,6 +52,7 @@ from ground_station.tuner.tuner import Tuner
 from shared import protocol
 from shared.config import LOOP_HZ_RANGE, StationConfig
 from shared.errors import NegdampError
+from shared.protocol import worth_logging
 
 log = logging.getLogger("negdamp.ground")
 
@@ -96,19 +97,6 @@ ROUND_TRIP_STAGES = ("tell", "ask", "publish", "deliver", "report")
 telemetry showing the next β), window by window: their sum is the round trip exactly (one
 clock's consecutive readings). ``journal`` runs beside ``deliver``; ``close`` and ``score`` come
 before the round trip's start."""
-
-
-LOGGED_FIRST = 20
-"""Refusals of one kind logged one by one (:func:`worth_logging`)."""
-LOG_EVERY = 1000
-"""After those, one in this many is logged."""
-
-
-def worth_logging(n: int) -> bool:
-    """Log the ``n``-th refusal of a kind (a rejected message, an unknown device, a message that
-    raised): the first :data:`LOGGED_FIRST`, then one in :data:`LOG_EVERY`. Every one is
-    counted; a flood must not flood the log too."""
-    return n <= LOGGED_FIRST or not n % LOG_EVERY
 
 
 RATE_SPACINGS = 1000

@@ -37,13 +37,13 @@ import msgspec
 import numpy as np
 import zenoh
 
-from ground_station.station.core import DeviceTrack, StationCore, worth_logging
+from ground_station.station.core import DeviceTrack, StationCore
 from ground_station.station.windowing import Window
 from ground_station.viewer.live import LiveView
 from shared import keys, protocol
 from shared.config import StationConfig
 from shared.errors import NegdampError
-from shared.protocol import Reason, Rejected
+from shared.protocol import Reason, Rejected, worth_logging
 from shared.transport import CachedHeads, advanced_subscriber
 
 log = logging.getLogger("negdamp.ground")
@@ -214,7 +214,7 @@ class Station:
 
     def _reject(self, reason: Reason, what: str = "", detail: object = "") -> None:
         """Count a refused message by reason; log it if it is worth it, per reason
-        (:func:`~ground_station.station.core.worth_logging`: a flood must not flood the log)."""
+        (:func:`~shared.protocol.worth_logging`: a flood must not flood the log)."""
         n = self.rejected.get(reason.value, 0) + 1
         self.rejected[reason.value] = n
         if worth_logging(n):
@@ -369,7 +369,7 @@ class Station:
     def _handle(self, handler: Callable[..., None], *args: Any) -> None:
         """One message to its handler. A message that still makes one raise (a case no check
         foresaw) is dropped, counted (``errors`` in the summary) and logged with its traceback
-        (as :func:`~ground_station.station.core.worth_logging` says): it costs the session
+        (as :func:`~shared.protocol.worth_logging` says): it costs the session
         nothing else. A :class:`NegdampError` is the station's, not the message's, and ends it."""
         try:
             handler(*args)

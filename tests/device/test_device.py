@@ -612,22 +612,21 @@ def test_a_flood_of_configuration_queries_is_answered_only_up_to_its_rate(
     clock = FakeClock(100.0)
     link = ZenohLink(session, "t2", queue_size=8, config_reply=lambda: b"{}", clock=clock.now)
     try:
-        _count_answers(session, link, clock)
+        pending = [session.get(keys.config("t2"), timeout=2.0) for _ in range(50)]
+        answered = sum(1 for handler in pending for reply in handler if reply.ok is not None)
+        assert answered == link_module.CONFIG_REPLIES_BURST
+        assert link.queries_refused == 50 - link_module.CONFIG_REPLIES_BURST
+        clock.advance(2.5 / link_module.CONFIG_REPLIES_PER_S)  # two and a half answers of time
+        again = [
+            r
+            for _ in range(3)
+            for r in session.get(keys.config("t2"), timeout=2.0)
+            if r.ok is not None
+        ]
+        assert len(again) == 2
+        assert link.queries_refused == 50 - link_module.CONFIG_REPLIES_BURST + 1
     finally:
         link.close()
-
-
-def _count_answers(session: zenoh.Session, link: ZenohLink, clock: FakeClock) -> None:
-    pending = [session.get(keys.config("t2"), timeout=2.0) for _ in range(50)]
-    answered = sum(1 for handler in pending for reply in handler if reply.ok is not None)
-    assert answered == link_module.CONFIG_REPLIES_BURST
-    assert link.queries_refused == 50 - link_module.CONFIG_REPLIES_BURST
-    clock.advance(2.5 / link_module.CONFIG_REPLIES_PER_S)  # two and a half answers of time
-    again = [
-        r for _ in range(3) for r in session.get(keys.config("t2"), timeout=2.0) if r.ok is not None
-    ]
-    assert len(again) == 2
-    assert link.queries_refused == 50 - link_module.CONFIG_REPLIES_BURST + 1
 
 
 def test_the_drain_keeps_to_its_time_bound(zlink: tuple[zenoh.Session, ZenohLink]) -> None:
