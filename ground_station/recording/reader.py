@@ -60,10 +60,25 @@ class DeviceRecording:
         return "terrain" in self.arrays
 
 
-CORRUPT: Final = (McapError, EOFError, struct.error, ZstdError)
+CORRUPT: Final = (
+    McapError,
+    EOFError,
+    struct.error,
+    ZstdError,
+    RuntimeError,
+    ValueError,
+    KeyError,
+    IndexError,
+    OverflowError,
+    MemoryError,
+)
 """What reading a damaged MCAP file raises: cut short, or a record or compressed chunk that does
 not parse (flipped bytes). A finished file's is a clear error naming where; an unfinished
-(crashed) file ends there, with what came before kept."""
+(crashed) file ends there, with what came before kept. Beyond the library's own errors, flipped
+bytes were measured to raise (docs/reliability.md, "damaged recording"): RuntimeError from an
+LZ4 chunk (``lz4.frame`` has no error class of its own; recordings of other tools may use it),
+UnicodeDecodeError (a ValueError) from a record's string, KeyError from a message whose channel
+id is not in the summary, OverflowError and MemoryError from a length that is not one."""
 
 
 def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Recorded]:
@@ -81,7 +96,7 @@ def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Record
         try:
             reader = make_reader(f)
             summary = reader.get_summary()
-        except (*CORRUPT, ValueError):
+        except CORRUPT:
             # No summary to trust (struct.error: cut inside a fixed-size field, read raw).
             summary = None
         f.seek(0)
@@ -100,8 +115,15 @@ def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Record
                 yield Recorded(channel.topic, msg.log_time, msg.publish_time, msg.data)
         except CORRUPT as exc:
             if summary is not None:
-                raise NegdampError(f"{path}: corrupt at byte {f.tell()}: {exc}") from None
+                raise NegdampError(f"{path}: corrupt at byte {f.tell()}: {_why(exc)}") from None
             # A truncated file ends here; what came before is kept.
+
+
+def _why(exc: BaseException) -> str:
+    """What was wrong, in a line: a KeyError's text is only the key."""
+    if isinstance(exc, KeyError):
+        return f"a record names id {exc}, which the file does not declare"
+    return str(exc) or type(exc).__name__
 
 
 def _count_quarantined(data: bytes, skipped: Skipped | None) -> None:

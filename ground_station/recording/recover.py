@@ -55,7 +55,7 @@ def _copy(fin: IO[bytes], w: Writer) -> tuple[int, str | None]:
                 n += 1
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, rec.metadata)
-    except (*CORRUPT, ValueError, OSError) as exc:
+    except (*CORRUPT, OSError) as exc:
         # struct.error: the file ends inside a record's fixed-size field.
         return n, f"{type(exc).__name__}: {exc}".rstrip(": ")
     return n, None

@@ -4,6 +4,8 @@ without ground truth; the MCAP records read without the mcap library equal the l
 
 from __future__ import annotations
 
+import json
+import struct
 from pathlib import Path
 
 import msgspec
@@ -143,3 +145,72 @@ def test_flipped_bytes_in_a_compressed_chunk_are_a_corrupt_file_not_a_crash(
     assert 0 < n < len(batches)
     assert stop is not None
     assert len(load(tmp_path / "kept.mcap")["exo1"].arrays["t_s"]) == 10 * n
+
+
+def _plain_mcap(path: Path, batches: list[protocol.TelemetryBatch], compression: str) -> None:
+    """A recording as another tool may write it: the mcap library's writer, LZ4 or no chunk
+    compression (negdamp's own are zstd)."""
+    from mcap.writer import CompressionType, Writer  # noqa: PLC0415
+
+    codec = protocol.CODECS["telemetry"]
+    with path.open("wb") as f:
+        w = Writer(f, chunk_size=4096, compression=CompressionType[compression])
+        w.start()
+        schema = json.dumps(codec.json_schema()).encode()
+        sid = w.register_schema(f"negdamp.{codec.kind.__name__}", "jsonschema", schema)
+        ch = w.register_channel(KEY, "json", sid)
+        for i, b in enumerate(batches):
+            w.add_message(ch, 1_000 + i, protocol.TELEMETRY.encode(b), i)
+        w.finish()
+
+
+def _damage(path: Path, how: str, batches: list[protocol.TelemetryBatch]) -> None:
+    """One flaw of each kind that once escaped every reader as a traceback."""
+    if how == "lz4_chunk":
+        _plain_mcap(path, batches, "LZ4")
+    elif how == "channel_id":
+        _plain_mcap(path, batches, "NONE")
+    else:
+        _write(path, batches)
+    data = bytearray(path.read_bytes())
+    if how in ("compression_name", "records_length"):
+        at = data.index(b"\x04\x00\x00\x00zstd")  # the first chunk's compression string
+        if how == "compression_name":
+            data[at + 4] = 0x9B  # not UTF-8: UnicodeDecodeError
+        else:
+            data[at + 8 : at + 16] = struct.pack("<Q", 0xFFFF_FFFF_FFFF_FFF0)  # OverflowError
+    elif how == "lz4_chunk":
+        at = data.index(b"\x03\x00\x00\x00lz4") + 7 + 8  # past the name and the records length
+        data[at : at + 3] = bytes(255 - b for b in data[at : at + 3])  # lz4's RuntimeError
+    else:  # the first message's channel id, one the summary does not have: KeyError
+        at = data.index(protocol.TELEMETRY.encode(batches[0])) - 22
+        data[at : at + 2] = struct.pack("<H", 0x3456)
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    ("how", "kept"),
+    [("compression_name", 0), ("records_length", 0), ("lz4_chunk", 0), ("channel_id", 199)],
+)
+def test_a_damaged_recording_is_a_clear_error_of_every_reader_not_a_traceback(
+    how: str, kept: int, batches: list[protocol.TelemetryBatch], tmp_path: Path
+) -> None:
+    """Flipped bytes raised UnicodeDecodeError, OverflowError, lz4's RuntimeError or KeyError
+    out of analyze, replay and recover. Now reading names the file and the byte, and recover
+    keeps what it could read (the damage here is in the first chunk, or in one message's
+    header) or says there was nothing."""
+    from ground_station.recording.recover import recover  # noqa: PLC0415
+
+    path = tmp_path / "r.mcap"
+    _damage(path, how, batches[:200])
+    with pytest.raises(NegdampError, match=r"r\.mcap: corrupt at byte \d+: .+"):
+        load(path)
+    out = tmp_path / "kept.mcap"
+    if kept == 0:
+        with pytest.raises(NegdampError, match="nothing to recover"):
+            recover(path, out)
+        assert not out.exists()
+    else:
+        n, _ = recover(path, out)
+        assert n == kept
+        assert len(load(out)["exo1"].arrays["t_s"]) == 10 * kept
