@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from optuna.storages.journal import BaseJournalBackend, JournalFileBackend
+from optuna.storages.journal._storage import JournalStorageReplayResult
 
 OPTUNA_LOCK_SUFFIX: Final = ".lock"  # optuna.storages.journal._file.LOCK_FILE_SUFFIX
 OWNER_SUFFIX: Final = ".owner"
@@ -73,13 +74,19 @@ class StudyInUseError(RuntimeError):
 def check_journal(path: Path) -> int:
     """Validate the journal's complete lines; return the length of a torn tail to cut.
 
-    Every complete line must be a JSON object with an ``op_code`` (Optuna's record format).
+    Every complete line must be a JSON object with an ``op_code`` (Optuna's record format) that
+    Optuna can apply after the lines before it: the lines are replayed here one at a time, as
+    ``JournalStorage`` replays them when it opens the file, so that a record Optuna cannot apply
+    (flipped bytes in a distribution, a key, an operation code: KeyError, TypeError or a failed
+    assertion inside Optuna) is named by its line, not raised out of Optuna on opening.
     Anything after the last newline is a write interrupted by a crash. Raises
     :class:`JournalCorruptError` for a bad complete line, without touching the file.
     """
     data = path.read_bytes()
     end = data.rfind(b"\n") + 1  # 0 when there is no newline at all
     offset = 0
+    # Optuna 5.0's own replay (pinned in pyproject.toml), the one JournalStorage runs on opening.
+    replay = JournalStorageReplayResult("check")
     for line_number, line in enumerate(data[:end].splitlines(keepends=True), start=1):
         try:
             record = json.loads(line)
@@ -87,6 +94,12 @@ def check_journal(path: Path) -> int:
             raise JournalCorruptError(path, offset, line_number, str(err)) from None
         if not isinstance(record, dict) or "op_code" not in record:
             raise JournalCorruptError(path, offset, line_number, "no op_code")
+        try:
+            replay.apply_logs([record])
+        except Exception as err:  # whatever Optuna raises on a record it cannot apply
+            why = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+            detail = f"Optuna cannot apply it: {why}"
+            raise JournalCorruptError(path, offset, line_number, detail) from None
         offset += len(line)
     return len(data) - end
 

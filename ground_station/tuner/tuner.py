@@ -446,14 +446,24 @@ class Tuner:
         first = self._offset
         self._n_trials = first + len(trials)
         self._done.truncate(first)
-        last = self._take_part(trials, first)
+        last = self._take_part(trials, self._part)
         self._last_beta = last if trials else self._closed_last_beta
 
-    def _take_part(self, trials: list[FrozenTrial], first: int) -> float | None:
-        """A part's trials (its trial 0 is number ``first`` of the study): the complete ones into
-        the complete trials; the last one's β (None without trials, or before its β was drawn)."""
+    def _take_part(self, trials: list[FrozenTrial], part: int) -> float | None:
+        """Part ``part``'s trials (its trial 0 is number ``_firsts[part]`` of the study): the
+        complete ones into the complete trials; the last one's β (None without trials, or before
+        its β was drawn).
+        A complete trial without a β is refused, naming the file: Optuna applied the record, but
+        it is not one this tuner wrote (flipped bytes in the parameter's name)."""
+        first = self._firsts[part]
         for t in trials:
             if t.state == TrialState.COMPLETE:
+                if PARAM not in t.params:
+                    raise ValueError(
+                        f"{self._part_path(part)}: trial {first + t.number} of study "
+                        f"{self.study_name} is complete without a {PARAM!r} parameter (it has "
+                        f"{sorted(t.params)}): the journal is damaged or not a negdamp study's"
+                    )
                 self._remember_done(first + t.number, t)
         last = trials[-1].params.get(PARAM) if trials else None
         return None if last is None else float(last)
@@ -513,7 +523,7 @@ class Tuner:
         repair_file(self._part_path(part))  # a torn tail is cut; garbage before it is an error
         trials = self._part_trials_of(part)
         first = self._firsts[part]
-        last = self._take_part(trials, first)
+        last = self._take_part(trials, part)
         if trials:
             self._closed_last_beta = last
         self._firsts.append(first + len(trials))

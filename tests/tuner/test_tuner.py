@@ -413,6 +413,54 @@ def test_corrupt_journal_raises_clear_error(
     assert path.read_bytes() == corrupted  # never modified when refusing
 
 
+# Line 10 of the journal after 3 trials is trial 1's β record (op_code 5), line 11 its result.
+_UNAPPLICABLE = {
+    "distribution_keyword": (10, '\\"log\\"', '\\"l-g\\"'),  # TypeError inside Optuna
+    "distribution_key": (10, '\\"name\\"', '\\"nxme\\"'),  # KeyError inside Optuna
+    "operation": (11, '"op_code":6', '"op_code":96'),  # Optuna's failed assertion
+}
+
+
+@pytest.mark.parametrize("flaw", sorted(_UNAPPLICABLE))
+def test_a_record_optuna_cannot_apply_is_named_by_its_line(
+    open_tuner: OpenTuner, flaw: str
+) -> None:
+    """A record that is valid JSON with an op_code but that Optuna cannot apply (one flipped
+    byte) raised KeyError, TypeError or AssertionError out of Optuna on opening: a traceback
+    that ended the station. Now it is refused as a corrupt journal, naming its line."""
+    tuner = open_tuner()
+    run_trials(tuner, 3)
+    path = tuner.journal_path
+    tuner.close()
+    index, old, new = _UNAPPLICABLE[flaw]
+    lines = path.read_text().splitlines(keepends=True)
+    assert old in lines[index - 1]
+    lines[index - 1] = lines[index - 1].replace(old, new)
+    corrupted = "".join(lines)
+    path.write_text(corrupted)
+    with pytest.raises(JournalCorruptError, match="Optuna cannot apply it") as info:
+        open_tuner()
+    assert info.value.line_number == index
+    assert info.value.offset == sum(len(line.encode()) for line in lines[: index - 1])
+    assert path.read_text() == corrupted  # never modified when refusing
+
+
+def test_a_complete_trial_without_a_beta_is_refused_naming_the_file(
+    open_tuner: OpenTuner,
+) -> None:
+    """Optuna applies a β record whose parameter name lost a byte; the tuner then met a complete
+    trial without β and raised KeyError on opening. Now it names the file and the trial."""
+    tuner = open_tuner()
+    run_trials(tuner, 3)
+    path = tuner.journal_path
+    tuner.close()
+    text = path.read_text()
+    path.write_text(text.replace('"param_name":"beta"', '"param_name":"bxta"', 2))
+    with pytest.raises(ValueError, match=r"trial 0 of study .* without a 'beta' parameter") as info:
+        open_tuner()
+    assert str(path) in str(info.value)
+
+
 def test_second_tuner_on_same_study_is_refused(open_tuner: OpenTuner) -> None:
     first = open_tuner()
     with pytest.raises(StudyInUseError, match="already open"):
