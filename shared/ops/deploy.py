@@ -350,6 +350,15 @@ def _check(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     port = _check(args)
     certs = Path(args.certs)
+    router_host = args.router.partition("/")[2].rpartition(":")[0]
+    try:
+        from shared.ops.certs import check_certificates  # noqa: PLC0415 (the ground extras)
+    except ImportError:  # a device-only install: no cryptography
+        warnings = ["certificates not checked: install negdamp's ground extras (cryptography)"]
+    else:
+        warnings = check_certificates(certs, router_host, [*args.station, *args.device])
+    for warning in warnings:
+        print(f"negdamp deploy: warning: {warning}", file=sys.stderr)
     on_host = Path(args.certs_on_host) if args.certs_on_host else certs.resolve()
     out = Path(args.out)
     try:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import configparser
+import datetime as dt
 import json
+import re
 import shutil
 import statistics
 import subprocess
@@ -701,3 +703,108 @@ def test_a_process_started_with_an_id_its_configuration_does_not_carry_refuses(
     proc = negdamp("device", "--zenoh-config", str(conf / "device-exo1.json5"), "--count", "2")
     assert proc.returncode == 2
     assert "one device's identity" in proc.stderr
+
+
+# --- deploy reads the certificates before it writes configurations around them ----------------
+
+
+def _encrypt_key(certs: Path) -> None:
+    key, plain = certs / "exo1.key", certs / "exo1.plain.key"
+    key.rename(plain)
+    subprocess.run(
+        ["openssl", "pkey", "-in", str(plain), "-aes256", "-passout", "pass:x", "-out", str(key)],
+        check=True,
+        capture_output=True,
+        timeout=30,
+    )
+
+
+def _copy_identity(src: Path, dst: Path, name: str, as_name: str) -> None:
+    for ext in (".pem", ".key"):
+        shutil.copy(src / f"{name}{ext}", dst / f"{as_name}{ext}")
+
+
+# flaw: (what is done to a copy of the lab's certificates, the --router host, the message)
+CERT_FLAWS = {
+    "router_not_named": (lambda c, o: None, "ground.lab", "router.pem: its subjectAltName names "
+                         "localhost, 127.0.0.1, not 'ground.lab'"),
+    "renamed_copy": (lambda c, o: _copy_identity(c, c, "exo1", "exo2"), "127.0.0.1",
+                     "exo2.pem: common name 'exo1', not 'exo2'"),
+    "strangers_ca": (lambda c, o: _copy_identity(o, c, "exo1", "exo1"), "127.0.0.1",
+                     "exo1.pem: not signed by this lab's CA"),
+    "wrong_key": (lambda c, o: shutil.copy(c / "exo2.key", c / "exo1.key"), "127.0.0.1",
+                  "exo1.key: not the key of"),
+    "not_pem": (lambda c, o: (c / "station-1.pem").write_text("junk\n"), "127.0.0.1",
+                "station-1.pem: not a PEM certificate"),
+    "encrypted_key": (lambda c, o: _encrypt_key(c), "127.0.0.1", "exo1.key: encrypted"),
+    "leaf_as_ca": (lambda c, o: shutil.copy(c / "exo1.pem", c / "ca.pem"), "127.0.0.1",
+                   "ca.pem: not a CA certificate"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("flaw", sorted(CERT_FLAWS))
+def test_deploy_refuses_certificates_the_handshakes_or_the_rules_would(
+    lab: dict[str, Path], tmp_path: Path, flaw: str
+) -> None:
+    """Each of these was written around without a word: a router certificate that does not name
+    the host the clients dial, a device's certificate copied under another device's name (the
+    rules key on the common name: its device could publish nothing), another lab's certificate,
+    a key that is not the certificate's, an encrypted key. Each was found only at the first
+    connection, as a TLS error or a silent denial. Now deploy names the file and writes nothing."""
+    certs = tmp_path / "certs"
+    shutil.copytree(lab["dir"] / "certs", certs)
+    spoil, host, needle = CERT_FLAWS[flaw]
+    spoil(certs, lab["other"])
+    out = tmp_path / "conf"
+    proc = negdamp("deploy", "--out", str(out), "--certs", str(certs), "--router",
+                   f"tls/{host}:7447", "--station", "station-1", "--device", "exo1",
+                   "--device", "exo2")  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert needle in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_deploy_refuses_a_certificate_out_of_date_and_warns_before_it_ends(
+    lab: dict[str, Path],
+) -> None:
+    from cryptography import x509  # noqa: PLC0415
+
+    from shared.errors import NegdampError  # noqa: PLC0415
+    from shared.ops.certs import EXPIRY_WARNING_DAYS, check_certificates  # noqa: PLC0415
+
+    certs = lab["dir"] / "certs"
+    names = ["station-1", "exo1", "exo2"]
+    assert check_certificates(certs, "127.0.0.1", names) == []
+    end = x509.load_pem_x509_certificate((certs / "exo1.pem").read_bytes()).not_valid_after_utc
+    # make_certs.sh gives the CA and every certificate the same days: the CA, read first, ends
+    # first (made a moment before the others).
+    with pytest.raises(NegdampError, match=r"ca\.pem: expired on"):
+        check_certificates(certs, "localhost", names, now=end + dt.timedelta(minutes=1))
+    with pytest.raises(NegdampError, match=r"ca\.pem: not valid before"):
+        check_certificates(certs, "localhost", names, now=dt.datetime(2000, 1, 1, tzinfo=dt.UTC))
+    soon = check_certificates(certs, "localhost", names, now=end - dt.timedelta(days=10))
+    assert len(soon) == 5  # the CA, the router and the three identities
+    assert all(re.search(r" expires in (9|10) days, on \d{4}-\d\d-\d\d$", w) for w in soon), soon
+    assert any("exo1.pem expires" in w for w in soon)
+    assert EXPIRY_WARNING_DAYS > 10
+
+
+def test_the_router_host_is_matched_as_tls_verification_matches_it() -> None:
+    import ipaddress  # noqa: PLC0415
+
+    from cryptography import x509  # noqa: PLC0415
+
+    from shared.ops.certs import host_matches  # noqa: PLC0415
+
+    ips = [x509.IPAddress(ipaddress.ip_address(a)) for a in ("10.0.0.5", "::1")]
+    san = x509.SubjectAlternativeName([x509.DNSName("*.lab.example"), x509.DNSName("Ground"), *ips])
+    assert host_matches("ground.lab.example", san)
+    assert host_matches("ground", san)
+    assert host_matches("GROUND.", san)
+    assert host_matches("10.0.0.5", san)
+    assert host_matches("[::1]", san)
+    assert not host_matches("a.b.lab.example", san)  # a wildcard covers one label
+    assert not host_matches("lab.example", san)
+    assert not host_matches("10.0.0.6", san)
+    assert not host_matches("ground2", san)
