@@ -750,17 +750,30 @@ def test_deploy_refuses_certificates_the_handshakes_or_the_rules_would(
     the host the clients dial, a device's certificate copied under another device's name (the
     rules key on the common name: its device could publish nothing), another lab's certificate,
     a key that is not the certificate's, an encrypted key. Each was found only at the first
-    connection, as a TLS error or a silent denial. Now deploy names the file and writes nothing."""
+    connection, as a TLS error or a silent denial. Now deploy names the file."""
+    from shared.errors import NegdampError  # noqa: PLC0415
+    from shared.ops.certs import check_certificates  # noqa: PLC0415
+
     certs = tmp_path / "certs"
     shutil.copytree(lab["dir"] / "certs", certs)
     spoil, host, needle = CERT_FLAWS[flaw]
     spoil(certs, lab["other"])
+    with pytest.raises(NegdampError, match=re.escape(needle)):
+        check_certificates(certs, host, ["station-1", "exo1", "exo2"])
+
+
+def test_deploy_with_a_certificate_it_refuses_writes_nothing(
+    lab: dict[str, Path], tmp_path: Path
+) -> None:
+    certs = tmp_path / "certs"
+    shutil.copytree(lab["dir"] / "certs", certs)
+    _copy_identity(certs, certs, "exo1", "exo2")
     out = tmp_path / "conf"
     proc = negdamp("deploy", "--out", str(out), "--certs", str(certs), "--router",
-                   f"tls/{host}:7447", "--station", "station-1", "--device", "exo1",
+                   "tls/127.0.0.1:7447", "--station", "station-1", "--device", "exo1",
                    "--device", "exo2")  # fmt: skip
     assert proc.returncode == 2, proc.stderr
-    assert needle in proc.stderr, proc.stderr
+    assert "exo2.pem: common name 'exo1', not 'exo2'" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out.exists()
 
