@@ -18,8 +18,9 @@ stair descent +30°          −6°             36°    66:34              96 st
 Stair descent (Beaulieu, Pelland & Robertson 2008, Gait Posture 27:564: stance 65:35–70:30) has a
 short swing and, around foot contact, a quick reversal: the hip extends in late swing to reach the
 lower step and flexes back a little as the knee yields under weight acceptance, before extending
-through stance (a dip of :data:`DESCENT_CONTACT_DIP` of the half-excursion, about 5°, over ≈ 0.1
-of the cycle; its depth is a modelling assumption). Those fast reversals are what the device's
+through stance (a dip of :data:`DESCENT_CONTACT_DIP` of the half-excursion, ≈ 3–6° over ≈ 0.15 s,
+σ = :data:`DESCENT_DIP_WIDTH` of the cycle; depth and width are modelling assumptions,
+docs/simulator.md "The stair-descent contact dip"). Those fast reversals are what the device's
 4 Hz filtered velocity lags behind, so its torque does negative work there.
 
 Level walking scales with speed v: cadence ∝ (v/1.1)^0.5, ROM ∝ (v/1.1)^0.35, stance fraction

@@ -8,17 +8,19 @@ counted by key and reason (``quarantine.Skipped``), never a reason to refuse the
 
 from __future__ import annotations
 
+import io
 import logging
+import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import IO, TYPE_CHECKING, Any, Final, cast
 
 import msgspec
 import numpy as np
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, make_reader
+from mcap.reader import McapReader, NonSeekingReader, make_reader
 from zstandard import ZstdError
 
 from ground_station.recording import quarantine
@@ -65,20 +67,50 @@ CORRUPT: Final = (
     EOFError,
     struct.error,
     ZstdError,
-    RuntimeError,
-    ValueError,
+    UnicodeDecodeError,
     KeyError,
-    IndexError,
     OverflowError,
-    MemoryError,
 )
 """What reading a damaged MCAP file raises: cut short, or a record or compressed chunk that does
 not parse (flipped bytes). A finished file's is a clear error naming where; an unfinished
 (crashed) file ends there, with what came before kept. Beyond the library's own errors, flipped
-bytes were measured to raise (docs/reliability.md, "damaged recording"): RuntimeError from an
-LZ4 chunk (``lz4.frame`` has no error class of its own; recordings of other tools may use it),
-UnicodeDecodeError (a ValueError) from a record's string, KeyError from a message whose channel
-id is not in the summary, OverflowError and MemoryError from a length that is not one."""
+bytes were measured to raise (docs/reliability.md, "damaged recording"): UnicodeDecodeError from
+a record's string, KeyError from a message whose channel id the file does not declare,
+OverflowError from an offset or length that is not one, and lz4's RuntimeError (:func:`corrupt`).
+A length beyond the file's end is read short (:class:`BoundedReads`) rather than allocated."""
+
+
+def corrupt(exc: BaseException) -> bool:
+    """Whether reading raised ``exc`` because the file is damaged: one of :data:`CORRUPT`, or a
+    damaged LZ4 chunk (``lz4.frame`` raises a bare RuntimeError, its message ``LZ4F_…``;
+    recordings of other tools may use LZ4). Any other error is not the file's and is raised."""
+    if isinstance(exc, CORRUPT):
+        return True
+    return type(exc) is RuntimeError and str(exc).startswith("LZ4F")
+
+
+class BoundedReads:
+    """The recording's file, with reads clipped to what is left of it: a damaged chunk length
+    (2⁴⁰ bytes, say) becomes a short read, which the reader reports as a file cut short, instead
+    of an attempt to allocate it (MemoryError)."""
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+        self._size = os.fstat(f.fileno()).st_size
+
+    def read(self, n: int | None = -1) -> bytes:
+        if n is None or n < 0:
+            return self._f.read()
+        return self._f.read(min(n, max(0, self._size - self._f.tell())))
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        return self._f.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def seekable(self) -> bool:
+        return True
 
 
 def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Recorded]:
@@ -93,15 +125,20 @@ def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Record
         if head[:5] != b"\x89MCAP":
             raise NegdampError(f"{path}: not an MCAP file (no MCAP magic at byte 0)")
         f.seek(0)
+        bounded = cast("IO[bytes]", BoundedReads(f))
         try:
-            reader = make_reader(f)
+            reader: McapReader = make_reader(bounded)
             summary = reader.get_summary()
-        except CORRUPT:
-            # No summary to trust (struct.error: cut inside a fixed-size field, read raw).
+        except (*CORRUPT, ValueError, OSError):
+            # No summary to trust (struct.error: cut inside a fixed-size field; OSError: a file
+            # shorter than the footer, whose end cannot be sought back from): read raw.
             summary = None
         f.seek(0)
-        if summary is None:  # unfinished (crashed) file: read the records in order
-            reader = NonSeekingReader(f, record_size_limit=1 << 28)
+        if summary is None or (not summary.channels and summary.chunk_indexes):
+            # Unfinished (crashed): read the records in order. So too a finished file whose
+            # summary does not repeat its channels (other tools' writers may leave them out):
+            # they are in the data section, ahead of their messages.
+            reader = NonSeekingReader(bounded, record_size_limit=1 << 28)
         try:
             for schema, channel, msg in reader.iter_messages(log_time_order=False):
                 if channel.topic == quarantine.TOPIC:
@@ -113,13 +150,17 @@ def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Record
                         f"{getattr(schema, 'name', None)!r}, not a negdamp message"
                     )
                 yield Recorded(channel.topic, msg.log_time, msg.publish_time, msg.data)
-        except CORRUPT as exc:
+        except OSError as exc:
+            raise NegdampError(f"{path}: cannot be read: {exc.strerror or exc}") from None
+        except Exception as exc:
+            if not corrupt(exc):
+                raise
             if summary is not None:
-                raise NegdampError(f"{path}: corrupt at byte {f.tell()}: {_why(exc)}") from None
+                raise NegdampError(f"{path}: corrupt at byte {f.tell()}: {why(exc)}") from None
             # A truncated file ends here; what came before is kept.
 
 
-def _why(exc: BaseException) -> str:
+def why(exc: BaseException) -> str:
     """What was wrong, in a line: a KeyError's text is only the key."""
     if isinstance(exc, KeyError):
         return f"a record names id {exc}, which the file does not declare"

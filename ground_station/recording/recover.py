@@ -4,13 +4,13 @@ unfinished file is copied into a fresh, indexed MCAP file."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import IO
+from typing import IO, cast
 
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from ground_station.recording.reader import CORRUPT
+from ground_station.recording.reader import CORRUPT, BoundedReads, corrupt, why
 from ground_station.recording.recorder import CHUNK_BYTES
 from shared.errors import NegdampError, check_file
 
@@ -42,7 +42,9 @@ def _copy(fin: IO[bytes], w: Writer) -> tuple[int, str | None]:
     channels: dict[int, int] = {}
     n = 0
     try:
-        for rec in StreamReader(fin, emit_chunks=False).records:
+        records = StreamReader(cast("IO[bytes]", BoundedReads(fin)), emit_chunks=False,
+                               record_size_limit=1 << 28).records  # fmt: skip
+        for rec in records:
             if isinstance(rec, Schema):
                 schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
             elif isinstance(rec, Channel) and rec.schema_id in schemas:
@@ -55,9 +57,11 @@ def _copy(fin: IO[bytes], w: Writer) -> tuple[int, str | None]:
                 n += 1
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, rec.metadata)
-    except (*CORRUPT, OSError) as exc:
+    except (*CORRUPT, ValueError, OSError, RuntimeError) as exc:
         # struct.error: the file ends inside a record's fixed-size field.
-        return n, f"{type(exc).__name__}: {exc}".rstrip(": ")
+        if isinstance(exc, RuntimeError) and not corrupt(exc):
+            raise
+        return n, f"{type(exc).__name__}: {why(exc)}"
     return n, None
 
 

@@ -96,6 +96,8 @@ def check_journal(path: Path) -> int:
             raise JournalCorruptError(path, offset, line_number, "no op_code")
         try:
             replay.apply_logs([record])
+        except (MemoryError, RecursionError):  # this machine's trouble, not the file's
+            raise
         except Exception as err:  # whatever Optuna raises on a record it cannot apply
             why = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
             detail = f"Optuna cannot apply it: {why}"

@@ -399,6 +399,12 @@ class Tuner:
             existing_id: int | None = self._storage.get_study_id_from_name(self.study_name)
         except KeyError:
             existing_id = None
+            others = [st.study_name for st in self._storage.get_all_studies()]
+            if others:  # one flipped byte in the name would start an empty study beside them
+                raise ValueError(
+                    f"{path} holds the study {', '.join(map(repr, others))}, not "
+                    f"{self.study_name!r}: damaged, or another study's journal under this name"
+                ) from None
         n_existing = self._offset + (
             0
             if existing_id is None
@@ -453,16 +459,24 @@ class Tuner:
         """Part ``part``'s trials (its trial 0 is number ``_firsts[part]`` of the study): the
         complete ones into the complete trials; the last one's β (None without trials, or before
         its β was drawn).
-        A complete trial without a β is refused, naming the file: Optuna applied the record, but
-        it is not one this tuner wrote (flipped bytes in the parameter's name)."""
+        A complete trial without a β or a value is refused, naming the file: Optuna applied the
+        records, but they are not what this tuner wrote (flipped bytes in the parameter's name,
+        a failed trial's state turned to complete)."""
         first = self._firsts[part]
         for t in trials:
             if t.state == TrialState.COMPLETE:
-                if PARAM not in t.params:
+                lacks = (
+                    f"a {PARAM!r} parameter (it has {sorted(t.params)})"
+                    if PARAM not in t.params
+                    else "a value"
+                    if t.value is None
+                    else None
+                )
+                if lacks:
                     raise ValueError(
                         f"{self._part_path(part)}: trial {first + t.number} of study "
-                        f"{self.study_name} is complete without a {PARAM!r} parameter (it has "
-                        f"{sorted(t.params)}): the journal is damaged or not a negdamp study's"
+                        f"{self.study_name} is complete without {lacks}: the journal is damaged "
+                        "or not a negdamp study's"
                     )
                 self._remember_done(first + t.number, t)
         last = trials[-1].params.get(PARAM) if trials else None

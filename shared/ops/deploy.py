@@ -318,6 +318,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _host_of(endpoint: str) -> str:
+    """The host of a Zenoh endpoint ``proto/HOST:PORT`` (an IPv6 address in brackets)."""
+    return endpoint.partition("/")[2].rpartition(":")[0]
+
+
 def _check(args: argparse.Namespace) -> str:
     """Refuse bad ids, a router endpoint that is not TLS and missing certificates; the port."""
     for kind, ids in (("station", args.station), ("device", args.device)):
@@ -330,8 +335,8 @@ def _check(args: argparse.Namespace) -> str:
                 raise NegdampError(f"{kind} id {i!r} is reserved (a certificate file name)")
     if set(args.station) & set(args.device):
         raise NegdampError("a station and a device cannot share an id")
-    proto, _, hostport = args.router.partition("/")
-    host, _, port = hostport.rpartition(":")
+    proto, host = args.router.partition("/")[0], _host_of(args.router)
+    port = args.router.rpartition(":")[2]
     if proto != "tls" or not host or not port.isdigit():
         raise NegdampError(f"--router must be tls/HOST:PORT, got {args.router!r}")
     certs = Path(args.certs)
@@ -350,13 +355,21 @@ def _check(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     port = _check(args)
     certs = Path(args.certs)
-    router_host = args.router.partition("/")[2].rpartition(":")[0]
+    router_host = _host_of(args.router)
     try:
         from shared.ops.certs import check_certificates  # noqa: PLC0415 (the ground extras)
-    except ImportError:  # a device-only install: no cryptography
+    except ModuleNotFoundError as exc:  # a device-only install: no cryptography
+        if (exc.name or "").split(".")[0] != "cryptography":
+            raise
         warnings = ["certificates not checked: install negdamp's ground extras (cryptography)"]
     else:
-        warnings = check_certificates(certs, router_host, [*args.station, *args.device])
+        warnings = check_certificates(
+            certs,
+            router_host,
+            [*args.station, *args.device],
+            router_links=bool(args.link_to) or args.accept_links,
+            link_hosts=tuple(_host_of(e) for e in args.link_to),
+        )
     for warning in warnings:
         print(f"negdamp deploy: warning: {warning}", file=sys.stderr)
     on_host = Path(args.certs_on_host) if args.certs_on_host else certs.resolve()

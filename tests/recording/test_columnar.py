@@ -147,14 +147,16 @@ def test_flipped_bytes_in_a_compressed_chunk_are_a_corrupt_file_not_a_crash(
     assert len(load(tmp_path / "kept.mcap")["exo1"].arrays["t_s"]) == 10 * n
 
 
-def _plain_mcap(path: Path, batches: list[protocol.TelemetryBatch], compression: str) -> None:
+def _plain_mcap(
+    path: Path, batches: list[protocol.TelemetryBatch], compression: str, **writer: bool
+) -> None:
     """A recording as another tool may write it: the mcap library's writer, LZ4 or no chunk
-    compression (negdamp's own are zstd)."""
+    compression (negdamp's own are zstd), or a summary without its channels."""
     from mcap.writer import CompressionType, Writer  # noqa: PLC0415
 
     codec = protocol.CODECS["telemetry"]
     with path.open("wb") as f:
-        w = Writer(f, chunk_size=4096, compression=CompressionType[compression])
+        w = Writer(f, chunk_size=4096, compression=CompressionType[compression], **writer)
         w.start()
         schema = json.dumps(codec.json_schema()).encode()
         sid = w.register_schema(f"negdamp.{codec.kind.__name__}", "jsonschema", schema)
@@ -177,34 +179,53 @@ def _damage(path: Path, how: str, batches: list[protocol.TelemetryBatch]) -> Non
         at = data.index(b"\x04\x00\x00\x00zstd")  # the first chunk's compression string
         if how == "compression_name":
             data[at + 4] = 0x9B  # not UTF-8: UnicodeDecodeError
-        else:
-            data[at + 8 : at + 16] = struct.pack("<Q", 0xFFFF_FFFF_FFFF_FFF0)  # OverflowError
+        else:  # OverflowError, or an attempt to allocate it (MemoryError)
+            data[at + 8 : at + 16] = struct.pack("<Q", 0xFFFF_FFFF_FFFF_FFF0)
     elif how == "lz4_chunk":
         at = data.index(b"\x03\x00\x00\x00lz4") + 7 + 8  # past the name and the records length
         data[at : at + 3] = bytes(255 - b for b in data[at : at + 3])  # lz4's RuntimeError
-    else:  # the first message's channel id, one the summary does not have: KeyError
+    elif how == "channel_id":  # the first message's, one the summary does not have: KeyError
         at = data.index(protocol.TELEMETRY.encode(batches[0])) - 22
         data[at : at + 2] = struct.pack("<H", 0x3456)
+    else:  # cut short inside the header, before the footer's size (OSError from the seek)
+        data = data[:20]
     path.write_bytes(bytes(data))
 
 
 @pytest.mark.parametrize(
-    ("how", "kept"),
-    [("compression_name", 0), ("records_length", 0), ("lz4_chunk", 0), ("channel_id", 199)],
+    ("how", "read", "kept"),
+    [
+        ("compression_name", None, 0),
+        # The chunk index still says where the chunk is, and a zstd frame ends by itself: read
+        # whole; recover, reading in order, trusts the length and stops at the file's end.
+        ("records_length", 200, 1),
+        ("lz4_chunk", None, 0),
+        ("channel_id", None, 199),
+        ("cut_at_20_bytes", 0, 0),
+    ],
 )
 def test_a_damaged_recording_is_a_clear_error_of_every_reader_not_a_traceback(
-    how: str, kept: int, batches: list[protocol.TelemetryBatch], tmp_path: Path
+    how: str,
+    read: int | None,
+    kept: int,
+    batches: list[protocol.TelemetryBatch],
+    tmp_path: Path,
 ) -> None:
     """Flipped bytes raised UnicodeDecodeError, OverflowError, lz4's RuntimeError or KeyError
-    out of analyze, replay and recover. Now reading names the file and the byte, and recover
-    keeps what it could read (the damage here is in the first chunk, or in one message's
-    header) or says there was nothing."""
+    out of analyze, replay and recover, and a file cut within its first 36 bytes an OSError.
+    Now reading names the file and the byte (or reads what there is), and recover keeps what it
+    could read (the damage here is in the first chunk, or in one message's header) or says there
+    was nothing."""
     from ground_station.recording.recover import recover  # noqa: PLC0415
 
     path = tmp_path / "r.mcap"
     _damage(path, how, batches[:200])
-    with pytest.raises(NegdampError, match=r"r\.mcap: corrupt at byte \d+: .+"):
-        load(path)
+    if read is None:
+        with pytest.raises(NegdampError, match=r"r\.mcap: corrupt at byte \d+: .+"):
+            load(path)
+    else:
+        got = load(path)
+        assert (len(got["exo1"].arrays["t_s"]) if got else 0) == 10 * read
     out = tmp_path / "kept.mcap"
     if kept == 0:
         with pytest.raises(NegdampError, match="nothing to recover"):
@@ -214,3 +235,14 @@ def test_a_damaged_recording_is_a_clear_error_of_every_reader_not_a_traceback(
         n, _ = recover(path, out)
         assert n == kept
         assert len(load(out)["exo1"].arrays["t_s"]) == 10 * kept
+
+
+def test_a_finished_recording_whose_summary_leaves_out_its_channels_is_read_whole(
+    batches: list[protocol.TelemetryBatch], tmp_path: Path
+) -> None:
+    """The mcap library's writer can leave the channels out of the summary; the seeking read
+    then met messages of undeclared channels (KeyError, later "corrupt"). The channels are in
+    the data section: such a file is read in order, whole."""
+    path = tmp_path / "r.mcap"
+    _plain_mcap(path, batches[:200], "ZSTD", repeat_channels=False, repeat_schemas=False)
+    assert len(load(path)["exo1"].arrays["t_s"]) == 2000

@@ -9,9 +9,11 @@ import re
 import shutil
 import statistics
 import subprocess
+import sys
 import time
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ import zenoh
 
 from ground_station.recording.reader import load
 from shared import keys, protocol
+from shared.errors import NegdampError
 from tests.conftest import negdamp
 from tests.helpers.system import Observer, Proc, free_port, processes, wait_for, wait_listening
 
@@ -727,7 +730,7 @@ def _copy_identity(src: Path, dst: Path, name: str, as_name: str) -> None:
 # flaw: (what is done to a copy of the lab's certificates, the --router host, the message)
 CERT_FLAWS = {
     "router_not_named": (lambda c, o: None, "ground.lab", "router.pem: its subjectAltName names "
-                         "localhost, 127.0.0.1, not 'ground.lab'"),
+                         "DNS:localhost, IP:127.0.0.1, not 'ground.lab'"),
     "renamed_copy": (lambda c, o: _copy_identity(c, c, "exo1", "exo2"), "127.0.0.1",
                      "exo2.pem: common name 'exo1', not 'exo2'"),
     "strangers_ca": (lambda c, o: _copy_identity(o, c, "exo1", "exo1"), "127.0.0.1",
@@ -737,8 +740,6 @@ CERT_FLAWS = {
     "not_pem": (lambda c, o: (c / "station-1.pem").write_text("junk\n"), "127.0.0.1",
                 "station-1.pem: not a PEM certificate"),
     "encrypted_key": (lambda c, o: _encrypt_key(c), "127.0.0.1", "exo1.key: encrypted"),
-    "leaf_as_ca": (lambda c, o: shutil.copy(c / "exo1.pem", c / "ca.pem"), "127.0.0.1",
-                   "ca.pem: not a CA certificate"),
 }  # fmt: skip
 
 
@@ -751,7 +752,6 @@ def test_deploy_refuses_certificates_the_handshakes_or_the_rules_would(
     rules key on the common name: its device could publish nothing), another lab's certificate,
     a key that is not the certificate's, an encrypted key. Each was found only at the first
     connection, as a TLS error or a silent denial. Now deploy names the file."""
-    from shared.errors import NegdampError  # noqa: PLC0415
     from shared.ops.certs import check_certificates  # noqa: PLC0415
 
     certs = tmp_path / "certs"
@@ -783,18 +783,17 @@ def test_deploy_refuses_a_certificate_out_of_date_and_warns_before_it_ends(
 ) -> None:
     from cryptography import x509  # noqa: PLC0415
 
-    from shared.errors import NegdampError  # noqa: PLC0415
     from shared.ops.certs import EXPIRY_WARNING_DAYS, check_certificates  # noqa: PLC0415
 
     certs = lab["dir"] / "certs"
     names = ["station-1", "exo1", "exo2"]
     assert check_certificates(certs, "127.0.0.1", names) == []
     end = x509.load_pem_x509_certificate((certs / "exo1.pem").read_bytes()).not_valid_after_utc
-    # make_certs.sh gives the CA and every certificate the same days: the CA, read first, ends
-    # first (made a moment before the others).
-    with pytest.raises(NegdampError, match=r"ca\.pem: expired on"):
+    # make_certs.sh gives the CA and every certificate the same days. The CA is a trust anchor,
+    # whose dates TLS does not check: a warning; the router's, read next, is refused.
+    with pytest.raises(NegdampError, match=r"router\.pem: expired on"):
         check_certificates(certs, "localhost", names, now=end + dt.timedelta(minutes=1))
-    with pytest.raises(NegdampError, match=r"ca\.pem: not valid before"):
+    with pytest.raises(NegdampError, match=r"router\.pem: not valid before"):
         check_certificates(certs, "localhost", names, now=dt.datetime(2000, 1, 1, tzinfo=dt.UTC))
     soon = check_certificates(certs, "localhost", names, now=end - dt.timedelta(days=10))
     assert len(soon) == 5  # the CA, the router and the three identities
@@ -821,3 +820,134 @@ def test_the_router_host_is_matched_as_tls_verification_matches_it() -> None:
     assert not host_matches("lab.example", san)
     assert not host_matches("10.0.0.6", san)
     assert not host_matches("ground2", san)
+
+
+def _ca(name: str, signer: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
+    """A CA certificate and its key (self-signed, or signed by ``signer``)."""
+    from cryptography import x509  # noqa: PLC0415
+    from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
+    from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
+    from cryptography.x509.oid import NameOID  # noqa: PLC0415
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
+    issuer_cert, issuer_key = signer if signer else (None, key)
+    now = dt.datetime.now(dt.UTC)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(subject)
+        .issuer_name(issuer_cert.subject if issuer_cert else subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(days=1))
+        .not_valid_after(now + dt.timedelta(days=400))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(issuer_key, hashes.SHA256())
+    )
+    return cert, key
+
+
+def _leaf(name: str, signer: tuple[Any, Any], san: list[Any]) -> tuple[Any, Any]:
+    from cryptography import x509  # noqa: PLC0415
+    from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
+    from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
+    from cryptography.x509.oid import NameOID  # noqa: PLC0415
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = dt.datetime.now(dt.UTC)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+        .issuer_name(signer[0].subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(days=1))
+        .not_valid_after(now + dt.timedelta(days=300))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.SubjectAlternativeName(san), critical=False)
+        .sign(signer[1], hashes.SHA256())
+    )
+    return cert, key
+
+
+def _pem(*certs: Any) -> bytes:
+    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
+
+    return b"".join(c.public_bytes(serialization.Encoding.PEM) for c in certs)
+
+
+def _key_pem(key: Any) -> bytes:
+    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
+
+    return key.private_bytes(
+        serialization.Encoding.PEM,
+        serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption(),
+    )
+
+
+def test_deploy_accepts_what_tls_accepts_an_intermediate_ca_a_ca_bundle_any_router_name(
+    lab: dict[str, Path], tmp_path: Path
+) -> None:
+    """A university's PKI (leaves signed by an issuing CA, each file the leaf and then that CA),
+    a ca.pem of a new and an old CA while the lab changes CAs, and, on a single site, a router
+    certificate whose common name is its host: rustls accepts all three, so deploy must."""
+    import ipaddress  # noqa: PLC0415
+
+    from cryptography import x509  # noqa: PLC0415
+
+    from shared.ops.certs import check_certificates  # noqa: PLC0415
+
+    names = ["station-1", "exo1"]
+    root = _ca("university root CA")
+    issuing = _ca("university issuing CA", root)
+    chained = tmp_path / "chained"
+    chained.mkdir()
+    (chained / "ca.pem").write_bytes(_pem(root[0]))
+    for name, cn in (("router", "ground.lab"), ("station-1", "station-1"), ("exo1", "exo1")):
+        san = [x509.DNSName("ground.lab"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+        cert, key = _leaf(cn, issuing, san)
+        (chained / f"{name}.pem").write_bytes(_pem(cert, issuing[0]))
+        (chained / f"{name}.key").write_bytes(_key_pem(key))
+    assert check_certificates(chained, "ground.lab", names) == []
+    # Where routers link, the router's common name is what the rules trust: then it must be so.
+    with pytest.raises(NegdampError, match=r"router\.pem: common name 'ground\.lab', not 'router'"):
+        check_certificates(chained, "ground.lab", names, router_links=True)
+    # Without the issuing CA in the leaf's file, nothing links it to the root.
+    (chained / "exo1.pem").write_bytes((chained / "exo1.pem").read_bytes().split(b"-----END")[0]
+                                       + b"-----END CERTIFICATE-----\n")  # fmt: skip
+    with pytest.raises(NegdampError, match=r"exo1\.pem: not signed by this lab's CA"):
+        check_certificates(chained, "ground.lab", names)
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(lab["dir"] / "certs", bundle)
+    (bundle / "ca.pem").write_bytes(
+        _pem(_ca("negdamp lab CA 2027")[0]) + (bundle / "ca.pem").read_bytes()
+    )
+    assert check_certificates(bundle, "127.0.0.1", names) == []
+    # A --link-to host the router's certificate does not name is a warning, not a refusal (the
+    # other site's router may present a certificate of its own).
+    warned = check_certificates(bundle, "127.0.0.1", names, link_hosts=("site-b.lab",))
+    assert len(warned) == 1
+    assert "does not name 'site-b.lab' (--link-to)" in warned[0]
+
+
+def test_deploy_without_cryptography_says_it_did_not_check_and_writes(
+    lab: dict[str, Path], tmp_path: Path
+) -> None:
+    """A device-only install has no cryptography: deploy still writes the configurations, and
+    says the certificates were not checked (any other failed import is not hidden so)."""
+    out = tmp_path / "conf"
+    code = (
+        "import sys; sys.modules['cryptography'] = None; from shared.cli import main; "
+        f"sys.exit(main(['deploy', '--out', {str(out)!r}, '--certs', "
+        f"{str(lab['dir'] / 'certs')!r}, '--router', 'tls/127.0.0.1:7447', "
+        "'--station', 'station-1', '--device', 'exo1']))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT,
+        check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "warning: certificates not checked: install negdamp's ground extras" in proc.stderr
+    assert (out / "device-exo1.json5").is_file()

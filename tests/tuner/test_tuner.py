@@ -461,6 +461,40 @@ def test_a_complete_trial_without_a_beta_is_refused_naming_the_file(
     assert str(path) in str(info.value)
 
 
+def test_a_failed_trial_turned_complete_is_refused_naming_the_file(
+    open_tuner: OpenTuner,
+) -> None:
+    tuner = open_tuner()
+    run_trials(tuner, 2)
+    proposal = tuner.ask()
+    tuner.fail(proposal.trial_number, "link gap")
+    path = tuner.journal_path
+    tuner.close()
+    text = path.read_text()
+    fail = '"state":3,"values":null'  # TrialState.FAIL, in the record that failed trial 2
+    assert text.count(fail) == 1
+    path.write_text(text.replace(fail, '"state":1,"values":null'))
+    with pytest.raises(ValueError, match=r"trial 2 of study .* is complete without a value"):
+        open_tuner()
+
+
+def test_a_journal_whose_study_name_lost_a_byte_is_refused_not_started_afresh(
+    open_tuner: OpenTuner,
+) -> None:
+    """One flipped byte in the name of the study its first record creates made the tuner start
+    a new, empty study in the same file: its trials silently ignored. Now it is refused."""
+    tuner = open_tuner()
+    run_trials(tuner, 3)
+    path = tuner.journal_path
+    name = tuner.study_name
+    tuner.close()
+    text = path.read_text()
+    path.write_text(text.replace(f'"study_name":"{name}"', f'"study_name":"{name[:-1]}X"', 1))
+    with pytest.raises(ValueError, match=rf"holds the study '{name[:-1]}X', not '{name}'"):
+        open_tuner()
+    assert path.read_text().count("op_code") == text.count("op_code")  # nothing appended
+
+
 def test_second_tuner_on_same_study_is_refused(open_tuner: OpenTuner) -> None:
     first = open_tuner()
     with pytest.raises(StudyInUseError, match="already open"):
