@@ -149,6 +149,19 @@ def test_config_show_kind_reads_back_with_check(tmp_path: Path, kind: str) -> No
     assert json.loads((tmp_path / "check.json").read_text()) == defaults
 
 
+def test_config_check_of_a_folder_or_binary_file_says_what_it_is(tmp_path: Path) -> None:
+    """It said ``cannot read: [Errno 21] Is a directory: '…'`` (Python's own wording) and, for a
+    binary file, the codec's."""
+    (tmp_path / "bad.toml").write_bytes(b"\xff\xfe bad")
+    _clean_error(
+        negdamp("config", "check", "station", str(tmp_path)), f"{tmp_path}: is a directory"
+    )
+    _clean_error(
+        negdamp("config", "check", "station", str(tmp_path / "bad.toml")),
+        "bad.toml: not UTF-8 text (invalid start byte at byte 0)",
+    )
+
+
 def test_config_show_all_names_each_kind() -> None:
     proc = negdamp("config", "show")
     assert proc.returncode == 0, proc.stderr
