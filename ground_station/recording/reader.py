@@ -21,6 +21,8 @@ import msgspec
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import McapReader, NonSeekingReader, make_reader
+from mcap.stream_reader import get_chunk_data_stream
+from mcap.summary import Summary
 from zstandard import ZstdError
 
 from ground_station.recording import quarantine
@@ -76,23 +78,43 @@ not parse (flipped bytes). A finished file's is a clear error naming where; an u
 (crashed) file ends there, with what came before kept. Beyond the library's own errors, flipped
 bytes were measured to raise (docs/reliability.md, "damaged recording"): UnicodeDecodeError from
 a record's string, KeyError from a message whose channel id the file does not declare,
-OverflowError from an offset or length that is not one, and lz4's RuntimeError (:func:`corrupt`).
-A length beyond the file's end is read short (:class:`BoundedReads`) rather than allocated."""
+OverflowError from an offset or length that is not one, and what decompressing a damaged chunk
+raises (:func:`corrupt`). A length beyond the file's end, or beyond :data:`READ_CAP`, is read
+short (:class:`BoundedReads`) rather than allocated."""
+
+
+_DECOMPRESS: Final = get_chunk_data_stream.__code__
+"""mcap's chunk decompression (mcap 1.6, pinned): what it raises is the chunk's bytes' doing."""
 
 
 def corrupt(exc: BaseException) -> bool:
     """Whether reading raised ``exc`` because the file is damaged: one of :data:`CORRUPT`, or a
-    damaged LZ4 chunk (``lz4.frame`` raises a bare RuntimeError, its message ``LZ4F_…``;
-    recordings of other tools may use LZ4). Any other error is not the file's and is raised."""
+    RuntimeError or MemoryError raised while a chunk was decompressed. ``lz4.frame`` raises a bare
+    RuntimeError for a damaged frame (recordings of other tools may use LZ4), and zstd allocates
+    what a frame header declares (one flipped bit there: 7·10¹⁷ bytes). Raised anywhere else,
+    they are not the file's and go on up."""
     if isinstance(exc, CORRUPT):
         return True
-    return type(exc) is RuntimeError and str(exc).startswith("LZ4F")
+    if type(exc) not in (RuntimeError, MemoryError):
+        return False
+    tb = exc.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code is _DECOMPRESS:
+            return True
+        tb = tb.tb_next
+    return False
+
+
+READ_CAP: Final = 1 << 28
+"""The largest read: no record of a recording is larger (the recorder's chunks are 1 MiB; the
+in-order read refuses a larger record)."""
 
 
 class BoundedReads:
-    """The recording's file, with reads clipped to what is left of it: a damaged chunk length
-    (2⁴⁰ bytes, say) becomes a short read, which the reader reports as a file cut short, instead
-    of an attempt to allocate it (MemoryError)."""
+    """The recording's file, with reads clipped to what is left of it and to :data:`READ_CAP`: a
+    damaged chunk length (2⁴⁰ bytes, say) becomes a short read, which the reader reports as a
+    file cut short, instead of an attempt to allocate it (MemoryError) or to hold the rest of a
+    day's file in memory."""
 
     def __init__(self, f: IO[bytes]) -> None:
         self._f = f
@@ -101,7 +123,7 @@ class BoundedReads:
     def read(self, n: int | None = -1) -> bytes:
         if n is None or n < 0:
             return self._f.read()
-        return self._f.read(min(n, max(0, self._size - self._f.tell())))
+        return self._f.read(min(n, READ_CAP, max(0, self._size - self._f.tell())))
 
     def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
         return self._f.seek(offset, whence)
@@ -134,10 +156,10 @@ def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Record
             # shorter than the footer, whose end cannot be sought back from): read raw.
             summary = None
         f.seek(0)
-        if summary is None or (not summary.channels and summary.chunk_indexes):
+        if summary is None or (summary.chunk_indexes and not _declares_all(summary)):
             # Unfinished (crashed): read the records in order. So too a finished file whose
-            # summary does not repeat its channels (other tools' writers may leave them out):
-            # they are in the data section, ahead of their messages.
+            # summary does not repeat its channels or schemas (other tools' writers may leave
+            # them out): they are in the data section, ahead of their messages.
             reader = NonSeekingReader(bounded, record_size_limit=1 << 28)
         try:
             for schema, channel, msg in reader.iter_messages(log_time_order=False):
@@ -158,6 +180,13 @@ def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Record
             if summary is not None:
                 raise NegdampError(f"{path}: corrupt at byte {f.tell()}: {why(exc)}") from None
             # A truncated file ends here; what came before is kept.
+
+
+def _declares_all(summary: Summary) -> bool:
+    """Whether the summary holds every channel, and every channel's schema."""
+    return bool(summary.channels) and all(
+        c.schema_id == 0 or c.schema_id in summary.schemas for c in summary.channels.values()
+    )
 
 
 def why(exc: BaseException) -> str:

@@ -57,11 +57,12 @@ def _copy(fin: IO[bytes], w: Writer) -> tuple[int, str | None]:
                 n += 1
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, rec.metadata)
-    except (*CORRUPT, ValueError, OSError, RuntimeError) as exc:
+    except (*CORRUPT, ValueError, OSError, RuntimeError, MemoryError) as exc:
         # struct.error: the file ends inside a record's fixed-size field.
-        if isinstance(exc, RuntimeError) and not corrupt(exc):
+        if isinstance(exc, (RuntimeError, MemoryError)) and not corrupt(exc):
             raise
-        return n, f"{type(exc).__name__}: {why(exc)}"
+        text = why(exc)
+        return n, text if text == type(exc).__name__ else f"{type(exc).__name__}: {text}"
     return n, None
 
 

@@ -468,8 +468,8 @@ class Tuner:
                 lacks = (
                     f"a {PARAM!r} parameter (it has {sorted(t.params)})"
                     if PARAM not in t.params
-                    else "a value"
-                    if t.value is None
+                    else f"one value (it has {t.values})"
+                    if t.values is None or len(t.values) != 1
                     else None
                 )
                 if lacks:

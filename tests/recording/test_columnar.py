@@ -168,7 +168,7 @@ def _plain_mcap(
 
 def _damage(path: Path, how: str, batches: list[protocol.TelemetryBatch]) -> None:
     """One flaw of each kind that once escaped every reader as a traceback."""
-    if how == "lz4_chunk":
+    if how in ("lz4_chunk", "lz4_short"):
         _plain_mcap(path, batches, "LZ4")
     elif how == "channel_id":
         _plain_mcap(path, batches, "NONE")
@@ -184,6 +184,16 @@ def _damage(path: Path, how: str, batches: list[protocol.TelemetryBatch]) -> Non
     elif how == "lz4_chunk":
         at = data.index(b"\x03\x00\x00\x00lz4") + 7 + 8  # past the name and the records length
         data[at : at + 3] = bytes(255 - b for b in data[at : at + 3])  # lz4's RuntimeError
+    elif how == "lz4_short":  # the records length 8 short: lz4's "Frame incomplete" RuntimeError
+        at = data.index(b"\x03\x00\x00\x00lz4") + 7
+        (length,) = struct.unpack_from("<Q", data, at)
+        struct.pack_into("<Q", data, at, length - 8)
+    elif how == "zstd_frame_header":  # the second chunk's: a content size zstd tries to allocate
+        at = data.index(b"\x04\x00\x00\x00zstd", data.index(b"\x04\x00\x00\x00zstd") + 1)
+        frame = at + 8 + 8
+        assert data[frame : frame + 4] == b"\x28\xb5\x2f\xfd"
+        data[frame + 4] = 0xE0  # an 8-byte content size, a single segment …
+        struct.pack_into("<Q", data, frame + 5, 1 << 59)  # … of 2⁵⁹ bytes: MemoryError
     elif how == "channel_id":  # the first message's, one the summary does not have: KeyError
         at = data.index(protocol.TELEMETRY.encode(batches[0])) - 22
         data[at : at + 2] = struct.pack("<H", 0x3456)
@@ -200,6 +210,9 @@ def _damage(path: Path, how: str, batches: list[protocol.TelemetryBatch]) -> Non
         # whole; recover, reading in order, trusts the length and stops at the file's end.
         ("records_length", 200, 1),
         ("lz4_chunk", None, 0),
+        ("lz4_short", None, 0),
+        # The recorder's first chunk holds its first message alone (flushed at once).
+        ("zstd_frame_header", None, 1),
         ("channel_id", None, 199),
         ("cut_at_20_bytes", 0, 0),
     ],
@@ -237,12 +250,41 @@ def test_a_damaged_recording_is_a_clear_error_of_every_reader_not_a_traceback(
         assert len(load(out)["exo1"].arrays["t_s"]) == 10 * kept
 
 
+@pytest.mark.parametrize("left_out", ["channels", "schemas", "both"])
 def test_a_finished_recording_whose_summary_leaves_out_its_channels_is_read_whole(
-    batches: list[protocol.TelemetryBatch], tmp_path: Path
+    batches: list[protocol.TelemetryBatch], tmp_path: Path, left_out: str
 ) -> None:
-    """The mcap library's writer can leave the channels out of the summary; the seeking read
-    then met messages of undeclared channels (KeyError, later "corrupt"). The channels are in
-    the data section: such a file is read in order, whole."""
+    """The mcap library's writer can leave the channels or the schemas out of the summary; the
+    seeking read then met messages of undeclared channels or schemas (KeyError, later "corrupt").
+    They are in the data section: such a file is read in order, whole."""
     path = tmp_path / "r.mcap"
-    _plain_mcap(path, batches[:200], "ZSTD", repeat_channels=False, repeat_schemas=False)
+    repeat = {
+        "repeat_channels": left_out == "schemas",
+        "repeat_schemas": left_out == "channels",
+    }
+    _plain_mcap(path, batches[:200], "ZSTD", **repeat)
     assert len(load(path)["exo1"].arrays["t_s"]) == 2000
+
+
+@pytest.mark.parametrize("error", [RuntimeError("a bug"), MemoryError()])
+def test_an_error_that_is_not_the_file_s_is_not_called_damage(
+    batches: list[protocol.TelemetryBatch],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    error: Exception,
+) -> None:
+    """Only what decompressing a chunk raises counts as the file's damage: a RuntimeError or a
+    MemoryError from anywhere else (a bug, this machine short of memory) goes on up, on a
+    finished file and on a cut-short one alike, rather than "corrupt" or a silent end."""
+
+    def fail(topic: str) -> None:
+        raise error
+
+    path = tmp_path / "r.mcap"
+    _write(path, batches[:50])
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:-200])
+    monkeypatch.setattr(reader.protocol, "kind_of", fail)
+    for p in (path, cut):
+        with pytest.raises(type(error)):
+            load(p)

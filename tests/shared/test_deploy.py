@@ -951,3 +951,17 @@ def test_deploy_without_cryptography_says_it_did_not_check_and_writes(
     assert proc.returncode == 0, proc.stderr
     assert "warning: certificates not checked: install negdamp's ground extras" in proc.stderr
     assert (out / "device-exo1.json5").is_file()
+    # A cryptography that is there but broken (here: without its x509 module) is not taken for
+    # a missing one: the import error goes on up, and nothing is written.
+    broken = code.replace(
+        "sys.modules['cryptography'] = None",
+        "import types; sys.modules['cryptography'] = types.ModuleType('cryptography')",
+    ).replace(str(out), str(tmp_path / "conf2"))
+    proc = subprocess.run(
+        [sys.executable, "-c", broken], capture_output=True, text=True, timeout=120, cwd=ROOT,
+        check=False,
+    )  # fmt: skip
+    assert proc.returncode != 0
+    assert "ImportError" in proc.stderr
+    assert "certificates not checked" not in proc.stderr
+    assert not (tmp_path / "conf2").exists()

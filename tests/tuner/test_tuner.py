@@ -445,6 +445,27 @@ def test_a_record_optuna_cannot_apply_is_named_by_its_line(
     assert path.read_text() == corrupted  # never modified when refusing
 
 
+@pytest.mark.parametrize("error", [MemoryError, RecursionError])
+def test_the_journal_check_lets_this_machine_s_trouble_through(
+    open_tuner: OpenTuner, monkeypatch: pytest.MonkeyPatch, error: type[Exception]
+) -> None:
+    """Short of memory, or a recursion limit, while Optuna replays a record is not the file's
+    fault: it is raised as itself, not reported as a corrupt journal to be moved aside."""
+    from ground_station.tuner import journal  # noqa: PLC0415
+
+    tuner = open_tuner()
+    run_trials(tuner, 1)
+    path = tuner.journal_path
+    tuner.close()
+
+    def fail(self: object, logs: object) -> None:
+        raise error
+
+    monkeypatch.setattr(journal.JournalStorageReplayResult, "apply_logs", fail)
+    with pytest.raises(error):
+        journal.check_journal(path)
+
+
 def test_a_complete_trial_without_a_beta_is_refused_naming_the_file(
     open_tuner: OpenTuner,
 ) -> None:
@@ -474,7 +495,24 @@ def test_a_failed_trial_turned_complete_is_refused_naming_the_file(
     fail = '"state":3,"values":null'  # TrialState.FAIL, in the record that failed trial 2
     assert text.count(fail) == 1
     path.write_text(text.replace(fail, '"state":1,"values":null'))
-    with pytest.raises(ValueError, match=r"trial 2 of study .* is complete without a value"):
+    with pytest.raises(ValueError, match=r"trial 2 of study .* complete without one value"):
+        open_tuner()
+
+
+def test_a_value_whose_point_became_a_comma_is_refused_naming_the_file(
+    open_tuner: OpenTuner,
+) -> None:
+    """One bit (0x2E → 0x2C) turns ``"values":[0.75]`` into ``"values":[0,75]``: valid JSON that
+    Optuna applies, after which reading the trial's value raised RuntimeError (a two-objective
+    trial) and ended the station."""
+    tuner = open_tuner()
+    run_trials(tuner, 3, objective=lambda b: 0.75)
+    path = tuner.journal_path
+    tuner.close()
+    text = path.read_text()
+    assert text.count('"values":[0.75]') == 3
+    path.write_text(text.replace('"values":[0.75]', '"values":[0,75]', 1))
+    with pytest.raises(ValueError, match=r"trial 0 of study .* one value \(it has \[0, 75\]\)"):
         open_tuner()
 
 
