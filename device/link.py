@@ -16,6 +16,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import math
 import queue
 import threading
 import time
@@ -300,8 +301,7 @@ class ZenohLink:
     def settle(self) -> None:
         """Count the reasons of every junk payload still set aside (at most ``JUNK_QUEUE``,
         ~4 µs each): before the device's last status, so that it counts everything taken."""
-        while self._junk:
-            self._count_junk(self._junk.popleft())
+        self._sort_junk(math.inf, time.monotonic)
 
     def _drain_betas(self, left: int, until: float, now: Callable[[], float]) -> None:
         """Drain the β channel (see :meth:`drain`)."""

@@ -160,7 +160,7 @@ def iter_messages(path: Path, skipped: Skipped | None = None) -> Iterator[Record
             # Unfinished (crashed): read the records in order. So too a finished file whose
             # summary does not repeat its channels or schemas (other tools' writers may leave
             # them out): they are in the data section, ahead of their messages.
-            reader = NonSeekingReader(bounded, record_size_limit=1 << 28)
+            reader = NonSeekingReader(bounded, record_size_limit=READ_CAP)
         try:
             for schema, channel, msg in reader.iter_messages(log_time_order=False):
                 if channel.topic == quarantine.TOPIC:

@@ -10,7 +10,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from ground_station.recording.reader import CORRUPT, BoundedReads, corrupt, why
+from ground_station.recording.reader import CORRUPT, READ_CAP, BoundedReads, corrupt, why
 from ground_station.recording.recorder import CHUNK_BYTES
 from shared.errors import NegdampError, check_file
 
@@ -42,8 +42,8 @@ def _copy(fin: IO[bytes], w: Writer) -> tuple[int, str | None]:
     channels: dict[int, int] = {}
     n = 0
     try:
-        records = StreamReader(cast("IO[bytes]", BoundedReads(fin)), emit_chunks=False,
-                               record_size_limit=1 << 28).records  # fmt: skip
+        stream = cast("IO[bytes]", BoundedReads(fin))
+        records = StreamReader(stream, emit_chunks=False, record_size_limit=READ_CAP).records
         for rec in records:
             if isinstance(rec, Schema):
                 schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)

@@ -221,6 +221,16 @@ def _resume_seed(seed: int, n_existing_trials: int) -> int:
     return int(np.random.SeedSequence([seed, n_existing_trials]).generate_state(1)[0])
 
 
+def _lacks(trial: FrozenTrial) -> str | None:
+    """What a complete trial this tuner wrote cannot lack, if it lacks it: its β, or exactly one
+    value (two read as a multi-objective trial, whose ``value`` raises)."""
+    if PARAM not in trial.params:
+        return f"a {PARAM!r} parameter (it has {sorted(trial.params)})"
+    if trial.values is None or len(trial.values) != 1:
+        return f"one value (it has {trial.values})"
+    return None
+
+
 def _check_settings(
     device_id: str, user_id: str, c: TunerConfig, sampler: str, candidates: int
 ) -> None:
@@ -465,14 +475,7 @@ class Tuner:
         first = self._firsts[part]
         for t in trials:
             if t.state == TrialState.COMPLETE:
-                lacks = (
-                    f"a {PARAM!r} parameter (it has {sorted(t.params)})"
-                    if PARAM not in t.params
-                    else f"one value (it has {t.values})"
-                    if t.values is None or len(t.values) != 1
-                    else None
-                )
-                if lacks:
+                if lacks := _lacks(t):
                     raise ValueError(
                         f"{self._part_path(part)}: trial {first + t.number} of study "
                         f"{self.study_name} is complete without {lacks}: the journal is damaged "

@@ -72,9 +72,10 @@ def check_certificates(
             _check_common_name(path, leaf, name)
         _check_key(certs / f"{name}.key", path, leaf)
         if name == "router":
-            _check_router_names(path, leaf, router_host)
+            san = _san(leaf)
+            _check_router_names(path, san, router_host)
             for host in link_hosts:
-                if not host_matches(host, _san(leaf)):
+                if not host_matches(host, san):
                     warnings.append(
                         f"{path} does not name {host!r} (--link-to): if that router presents "
                         "this certificate, the link will be refused"
@@ -188,8 +189,7 @@ def _san(cert: x509.Certificate) -> x509.SubjectAlternativeName:
         return x509.SubjectAlternativeName([])
 
 
-def _check_router_names(path: Path, cert: x509.Certificate, host: str) -> None:
-    san = _san(cert)
+def _check_router_names(path: Path, san: x509.SubjectAlternativeName, host: str) -> None:
     if host_matches(host, san):
         return
     dns = [str(d) for d in san.get_values_for_type(x509.DNSName)]

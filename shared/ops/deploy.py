@@ -323,8 +323,9 @@ def _host_of(endpoint: str) -> str:
     return endpoint.partition("/")[2].rpartition(":")[0]
 
 
-def _check(args: argparse.Namespace) -> str:
-    """Refuse bad ids, a router endpoint that is not TLS and missing certificates; the port."""
+def _check(args: argparse.Namespace) -> tuple[str, str]:
+    """Refuse bad ids, a router endpoint that is not TLS and missing certificates; the router's
+    host and port."""
     for kind, ids in (("station", args.station), ("device", args.device)):
         for i in ids:
             try:
@@ -349,13 +350,13 @@ def _check(args: argparse.Namespace) -> str:
         raise NegdampError(
             f"{certs}: no certificate for {', '.join(missing)} (deploy/certs/make_certs.sh)"
         )
-    return str(port)
+    return host, port
 
 
 def run(args: argparse.Namespace) -> int:
-    port = _check(args)
+    router_host, port = _check(args)
     certs = Path(args.certs)
-    router_host = _host_of(args.router)
+    router_links = bool(args.link_to) or args.accept_links
     try:
         from shared.ops.certs import check_certificates  # noqa: PLC0415 (the ground extras)
     except ModuleNotFoundError as exc:  # a device-only install: no cryptography
@@ -367,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
             certs,
             router_host,
             [*args.station, *args.device],
-            router_links=bool(args.link_to) or args.accept_links,
+            router_links=router_links,
             link_hosts=tuple(_host_of(e) for e in args.link_to),
         )
     for warning in warnings:
@@ -393,7 +394,7 @@ def run(args: argparse.Namespace) -> int:
             args.station,
             args.device,
             users["router"],
-            router_links=bool(args.link_to) or args.accept_links,
+            router_links=router_links,
         )
     }
     for name in [*args.station, *args.device]:

@@ -822,8 +822,11 @@ def test_the_router_host_is_matched_as_tls_verification_matches_it() -> None:
     assert not host_matches("ground2", san)
 
 
-def _ca(name: str, signer: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
-    """A CA certificate and its key (self-signed, or signed by ``signer``)."""
+def _issue(
+    name: str, signer: tuple[Any, Any] | None = None, san: list[Any] | None = None
+) -> tuple[Any, Any]:
+    """A certificate and its key: a CA (no ``san``; self-signed without a ``signer``) or a leaf
+    with the subjectAltName ``san``, signed by ``signer`` (certificate, key)."""
     from cryptography import x509  # noqa: PLC0415
     from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
     from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
@@ -833,41 +836,19 @@ def _ca(name: str, signer: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
     subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
     issuer_cert, issuer_key = signer if signer else (None, key)
     now = dt.datetime.now(dt.UTC)
-    cert = (
+    builder = (
         x509.CertificateBuilder()
         .subject_name(subject)
         .issuer_name(issuer_cert.subject if issuer_cert else subject)
         .public_key(key.public_key())
         .serial_number(x509.random_serial_number())
         .not_valid_before(now - dt.timedelta(days=1))
-        .not_valid_after(now + dt.timedelta(days=400))
-        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-        .sign(issuer_key, hashes.SHA256())
+        .not_valid_after(now + dt.timedelta(days=400 if san is None else 300))
+        .add_extension(x509.BasicConstraints(ca=san is None, path_length=None), critical=True)
     )
-    return cert, key
-
-
-def _leaf(name: str, signer: tuple[Any, Any], san: list[Any]) -> tuple[Any, Any]:
-    from cryptography import x509  # noqa: PLC0415
-    from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
-    from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
-    from cryptography.x509.oid import NameOID  # noqa: PLC0415
-
-    key = ec.generate_private_key(ec.SECP256R1())
-    now = dt.datetime.now(dt.UTC)
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
-        .issuer_name(signer[0].subject)
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - dt.timedelta(days=1))
-        .not_valid_after(now + dt.timedelta(days=300))
-        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(x509.SubjectAlternativeName(san), critical=False)
-        .sign(signer[1], hashes.SHA256())
-    )
-    return cert, key
+    if san is not None:
+        builder = builder.add_extension(x509.SubjectAlternativeName(san), critical=False)
+    return builder.sign(issuer_key, hashes.SHA256()), key
 
 
 def _pem(*certs: Any) -> bytes:
@@ -899,14 +880,14 @@ def test_deploy_accepts_what_tls_accepts_an_intermediate_ca_a_ca_bundle_any_rout
     from shared.ops.certs import check_certificates  # noqa: PLC0415
 
     names = ["station-1", "exo1"]
-    root = _ca("university root CA")
-    issuing = _ca("university issuing CA", root)
+    root = _issue("university root CA")
+    issuing = _issue("university issuing CA", root)
     chained = tmp_path / "chained"
     chained.mkdir()
     (chained / "ca.pem").write_bytes(_pem(root[0]))
     for name, cn in (("router", "ground.lab"), ("station-1", "station-1"), ("exo1", "exo1")):
         san = [x509.DNSName("ground.lab"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
-        cert, key = _leaf(cn, issuing, san)
+        cert, key = _issue(cn, issuing, san)
         (chained / f"{name}.pem").write_bytes(_pem(cert, issuing[0]))
         (chained / f"{name}.key").write_bytes(_key_pem(key))
     assert check_certificates(chained, "ground.lab", names) == []
@@ -922,7 +903,7 @@ def test_deploy_accepts_what_tls_accepts_an_intermediate_ca_a_ca_bundle_any_rout
     bundle = tmp_path / "bundle"
     shutil.copytree(lab["dir"] / "certs", bundle)
     (bundle / "ca.pem").write_bytes(
-        _pem(_ca("negdamp lab CA 2027")[0]) + (bundle / "ca.pem").read_bytes()
+        _pem(_issue("negdamp lab CA 2027")[0]) + (bundle / "ca.pem").read_bytes()
     )
     assert check_certificates(bundle, "127.0.0.1", names) == []
     # A --link-to host the router's certificate does not name is a warning, not a refusal (the
